@@ -1,0 +1,16 @@
+//! coral-sim: the simulator core of coral.
+//!
+//! A pure-Rust replacement for the parts of CARLA that the CORAL study uses:
+//! a road map with a lane graph and traffic lights ([`map`]), a static scene
+//! of obstacles ([`scene`]), route planning ([`route`]) and episode sampling
+//! ([`episode`]), a vehicle model ([`vehicle`]), a polar LiDAR histogram
+//! ([`lidar`]), per-step events and termination, and batched stepping of many
+//! environments across threads.
+//!
+//! Coordinates follow OpenDRIVE: x east, y north, headings counter-clockwise
+//! from +x in radians, distances in metres, time in seconds.
+
+pub mod error;
+pub mod geom;
+
+pub use error::{Result, SimError};
