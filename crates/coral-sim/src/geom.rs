@@ -308,7 +308,7 @@ mod tests {
             let a = k as f64 * 0.05;
             Vec2::new(20.0 * a.cos(), 20.0 * a.sin())
         }).collect()).unwrap();
-        for &(s, t) in &[(1.0, 0.5), (10.0, -1.2), (30.0, 1.7), (45.0, 0.0)] {
+        for &(s, t) in &[(1.3, 0.5), (10.4, -1.2), (30.6, 1.7), (45.2, 0.0)] {
             let w = p.frame_to_world(s, t);
             let q = p.project(&w);
             assert!((q.s - s).abs() < 1e-9, "s {s} -> {}", q.s);
