@@ -12,5 +12,6 @@
 
 pub mod error;
 pub mod geom;
+pub mod map;
 
 pub use error::{Result, SimError};
