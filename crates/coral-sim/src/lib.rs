@@ -12,5 +12,6 @@
 
 pub mod error;
 pub mod geom;
+pub mod vehicle;
 
 pub use error::{Result, SimError};
