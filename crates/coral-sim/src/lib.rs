@@ -12,6 +12,9 @@
 
 pub mod error;
 pub mod geom;
+pub mod layout;
 pub mod map;
+pub mod quantities;
+pub mod vehicle;
 
 pub use error::{Result, SimError};
