@@ -12,5 +12,7 @@
 
 pub mod error;
 pub mod geom;
+pub mod lidar;
+pub mod scene;
 
 pub use error::{Result, SimError};
