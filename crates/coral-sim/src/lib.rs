@@ -13,8 +13,10 @@
 pub mod error;
 pub mod geom;
 pub mod layout;
+pub mod lidar;
 pub mod map;
 pub mod quantities;
+pub mod scene;
 pub mod vehicle;
 
 pub use error::{Result, SimError};
