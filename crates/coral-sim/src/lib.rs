@@ -13,5 +13,10 @@
 pub mod error;
 pub mod geom;
 pub mod map;
+pub mod route;
+pub mod episode;
+
+#[cfg(test)]
+mod test_maps;
 
 pub use error::{Result, SimError};
