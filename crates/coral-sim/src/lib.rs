@@ -10,13 +10,18 @@
 //! Coordinates follow OpenDRIVE: x east, y north, headings counter-clockwise
 //! from +x in radians, distances in metres, time in seconds.
 
+pub mod episode;
 pub mod error;
 pub mod geom;
 pub mod layout;
 pub mod lidar;
 pub mod map;
 pub mod quantities;
+pub mod route;
 pub mod scene;
 pub mod vehicle;
+
+#[cfg(test)]
+mod test_maps;
 
 pub use error::{Result, SimError};
