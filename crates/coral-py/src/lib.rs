@@ -1,1 +1,359 @@
+//! `coral._sim`: thin PyO3 bindings over coral-sim.
+//!
+//! Arguments are converted and checked first, then the GIL is released
+//! around the core call. Per-step arrays are NumPy arrays allocated once per
+//! batch and overwritten in place by every step.
 
+mod errors;
+
+use std::sync::Arc;
+
+use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+
+use coral_sim::batch::{BatchEnv, EpisodeSource};
+use coral_sim::config::{EnvConfig, StageParams, TerminationReason};
+use coral_sim::episode::{EpisodeSampler, EpisodeSpec};
+use coral_sim::layout::ObsLayout;
+use coral_sim::quantities::{NAMES, N_QUANTITIES};
+use coral_sim::world::World;
+use errors::IntoPy;
+
+/// A road map with its static scene, shared by environments.
+#[pyclass(name = "World", module = "coral._sim", frozen)]
+struct PyWorld {
+    inner: Arc<World>,
+}
+
+#[pymethods]
+impl PyWorld {
+    /// A built-in procedural town.
+    #[staticmethod]
+    #[pyo3(signature = (preset = coral_sim::town::DEFAULT_PRESET.to_string(), seed = 0))]
+    fn town(py: Python<'_>, preset: String, seed: u64) -> PyResult<PyWorld> {
+        let w = py.detach(|| World::town(&preset, seed)).py_err()?;
+        Ok(PyWorld { inner: Arc::new(w) })
+    }
+
+    #[getter]
+    fn name(&self) -> String {
+        self.inner.map.name.clone()
+    }
+
+    /// Summary of the map: lanes by type, junctions, lights, obstacles, size.
+    fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let m = &self.inner.map;
+        let d = PyDict::new(py);
+        d.set_item("name", &m.name)?;
+        let lanes = PyDict::new(py);
+        for (k, n) in m.lane_counts() {
+            lanes.set_item(k.name(), n)?;
+        }
+        d.set_item("lanes", lanes)?;
+        d.set_item("junctions", m.junctions().len())?;
+        d.set_item("light_controllers", m.controllers().len())?;
+        d.set_item("traffic_lights", m.lights().len())?;
+        d.set_item("obstacles", self.inner.scene.len())?;
+        let (lo, hi) = m.bounds();
+        d.set_item("bounds_m", ((lo.x, lo.y), (hi.x, hi.y)))?;
+        Ok(d)
+    }
+
+    /// Samples `n` episodes with route lengths in [d_min_m, d_max_m]; each is
+    /// returned as its JSON spec. Episode k uses seed `mix(seed, k)`.
+    #[pyo3(signature = (n, d_min_m, d_max_m, seed = 0))]
+    fn sample_episodes(&self, py: Python<'_>, n: usize, d_min_m: f64, d_max_m: f64, seed: u64) -> PyResult<Vec<String>> {
+        let world = self.inner.clone();
+        py.detach(move || {
+            let s = EpisodeSampler::new(&world.map, Default::default())?;
+            (0..n as u64)
+                .map(|k| s.sample(coral_sim::batch::mix(seed, k), d_min_m, d_max_m).map(|e| e.to_json()))
+                .collect::<Result<Vec<_>, _>>()
+        })
+        .py_err()
+    }
+}
+
+/// N environments stepped in parallel; see `coral.env` for the Gymnasium /
+/// stable-baselines3 wrappers.
+#[pyclass(name = "BatchEnv", module = "coral._sim", unsendable)]
+struct PyBatchEnv {
+    inner: BatchEnv,
+    obs: Py<PyArray2<f32>>,
+    terminal_obs: Py<PyArray2<f32>>,
+    quantities: Py<PyArray2<f32>>,
+    done: Py<PyArray1<u8>>,
+    reasons: Py<PyArray1<u8>>,
+    autopilot: Py<PyArray2<f32>>,
+}
+
+impl PyBatchEnv {
+    /// Copies the core buffers into the NumPy arrays (one memcpy each).
+    fn publish(&self, py: Python<'_>) -> PyResult<()> {
+        let copy2 = |dst: &Py<PyArray2<f32>>, src: &[f32]| -> PyResult<()> {
+            let b = dst.bind(py);
+            let mut w = b.readwrite();
+            w.as_slice_mut().map_err(|e| errors::InputError::new_err(e.to_string()))?.copy_from_slice(src);
+            Ok(())
+        };
+        copy2(&self.obs, self.inner.obs())?;
+        copy2(&self.terminal_obs, self.inner.terminal_obs())?;
+        copy2(&self.quantities, self.inner.quantities())?;
+        let copy1 = |dst: &Py<PyArray1<u8>>, src: &[u8]| -> PyResult<()> {
+            let b = dst.bind(py);
+            let mut w = b.readwrite();
+            w.as_slice_mut().map_err(|e| errors::InputError::new_err(e.to_string()))?.copy_from_slice(src);
+            Ok(())
+        };
+        copy1(&self.done, self.inner.done())?;
+        copy1(&self.reasons, self.inner.reasons())?;
+        Ok(())
+    }
+}
+
+#[pymethods]
+impl PyBatchEnv {
+    /// `config` is an environment config as JSON (unknown keys rejected);
+    /// `episodes`, if given, is a list of episode specs (JSON) to play in
+    /// order instead of sampling; `threads = 0` uses all cores.
+    #[new]
+    #[pyo3(signature = (world, n_envs, config = "{}", seed = 0, threads = 0, episodes = None))]
+    fn new(
+        py: Python<'_>,
+        world: &PyWorld,
+        n_envs: usize,
+        config: &str,
+        seed: u64,
+        threads: usize,
+        episodes: Option<Vec<String>>,
+    ) -> PyResult<PyBatchEnv> {
+        let cfg = EnvConfig::from_json(config).py_err()?;
+        let source = match episodes {
+            None => EpisodeSource::Sampled { base_seed: seed },
+            Some(list) => {
+                let specs = list
+                    .iter()
+                    .enumerate()
+                    .map(|(i, s)| EpisodeSpec::from_json(s).map_err(|e| coral_sim::SimError::episode(format!("episode {i}: {e}"))))
+                    .collect::<Result<Vec<_>, _>>()
+                    .py_err()?;
+                EpisodeSource::List(Arc::new(specs))
+            }
+        };
+        let world = world.inner.clone();
+        let inner = py.detach(move || -> coral_sim::Result<BatchEnv> {
+            let mut b = BatchEnv::new(world, cfg, n_envs, threads, source)?;
+            b.reset(None)?;
+            Ok(b)
+        }).py_err()?;
+        let n = inner.n_envs();
+        let d = inner.obs_dim();
+        let me = PyBatchEnv {
+            obs: PyArray2::zeros(py, [n, d], false).unbind(),
+            terminal_obs: PyArray2::zeros(py, [n, d], false).unbind(),
+            quantities: PyArray2::zeros(py, [n, N_QUANTITIES], false).unbind(),
+            done: PyArray1::zeros(py, [n], false).unbind(),
+            reasons: PyArray1::zeros(py, [n], false).unbind(),
+            autopilot: PyArray2::zeros(py, [n, 3], false).unbind(),
+            inner,
+        };
+        me.publish(py)?;
+        Ok(me)
+    }
+
+    #[getter]
+    fn n_envs(&self) -> usize {
+        self.inner.n_envs()
+    }
+
+    #[getter]
+    fn obs_dim(&self) -> usize {
+        self.inner.obs_dim()
+    }
+
+    /// Restarts every env (from base seed `seed` when given).
+    #[pyo3(signature = (seed = None))]
+    fn reset(&mut self, py: Python<'_>, seed: Option<u64>) -> PyResult<()> {
+        let inner = &mut self.inner;
+        py.detach(|| inner.reset(seed)).py_err()?;
+        self.publish(py)
+    }
+
+    /// Steps every env with `actions`, a C-contiguous float32 array of shape
+    /// (n_envs, 3): steer in [-1, 1], throttle and brake in [0, 1] (clamped;
+    /// NaN or inf rejected before any env moves).
+    fn step(&mut self, py: Python<'_>, actions: &Bound<'_, PyAny>) -> PyResult<()> {
+        let n = self.inner.n_envs();
+        let arr: PyReadonlyArray2<f32> = actions.extract().map_err(|_| {
+            let got = actions
+                .getattr("dtype")
+                .and_then(|d| Ok(format!("{} array of shape {}", d.str()?, actions.getattr("shape")?.str()?)))
+                .unwrap_or_else(|_| actions.get_type().name().map(|n| n.to_string()).unwrap_or_default());
+            errors::InputError::new_err(format!("actions must be a float32 array of shape ({n}, 3), got {got}"))
+        })?;
+        if arr.shape() != [n, 3] {
+            return Err(errors::InputError::new_err(format!("actions must have shape ({n}, 3), got {:?}", arr.shape())));
+        }
+        let slice = arr.as_slice().map_err(|_| errors::InputError::new_err("actions must be C-contiguous"))?;
+        let inner = &mut self.inner;
+        py.detach(|| inner.step(slice)).py_err()?;
+        self.publish(py)
+    }
+
+    /// Observations after the last step or reset, shape (n_envs, obs_dim).
+    /// The same array is overwritten by every step: copy what you keep.
+    fn obs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f32>> {
+        self.obs.bind(py).clone()
+    }
+
+    /// Final observations of episodes that ended on the last step.
+    fn terminal_obs<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f32>> {
+        self.terminal_obs.bind(py).clone()
+    }
+
+    /// Per-step quantities, shape (n_envs, n_quantities); columns in
+    /// `quantity_names()` order.
+    fn quantities<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f32>> {
+        self.quantities.bind(py).clone()
+    }
+
+    /// 0 running, 1 terminated, 2 truncated (step limit), per env.
+    fn done<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<u8>> {
+        self.done.bind(py).clone()
+    }
+
+    /// Termination reason codes of the last step (0 = none); see
+    /// `termination_reasons()`.
+    fn reasons<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<u8>> {
+        self.reasons.bind(py).clone()
+    }
+
+    /// Whether env i still has episodes to play (False once an episode list
+    /// is used up).
+    fn active(&self) -> Vec<bool> {
+        (0..self.inner.n_envs()).map(|i| self.inner.active(i)).collect()
+    }
+
+    /// Summaries of the episodes that ended on the last step: a list with a
+    /// dict for each env that finished, None elsewhere.
+    fn summaries<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
+        let out = PyList::empty(py);
+        for i in 0..self.inner.n_envs() {
+            match self.inner.summary(i) {
+                None => out.append(py.None())?,
+                Some(s) => {
+                    let d = PyDict::new(py);
+                    d.set_item("seed", s.seed)?;
+                    d.set_item("reason", s.reason.name())?;
+                    d.set_item("steps", s.steps)?;
+                    d.set_item("success", s.success)?;
+                    d.set_item("collision", s.collision)?;
+                    d.set_item("d0_m", s.d0_m)?;
+                    d.set_item("d_final_m", s.d_final_m)?;
+                    d.set_item("route_completion", s.route_completion)?;
+                    d.set_item("mean_lateral_m", s.mean_lateral_m)?;
+                    d.set_item("lane_invasions", s.lane_invasions)?;
+                    d.set_item("off_route_steps", s.off_route_steps)?;
+                    d.set_item("red_encounters", s.red_encounters)?;
+                    d.set_item("red_violations", s.red_violations)?;
+                    out.append(d)?;
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The current episode of env i as JSON.
+    fn episode(&self, i: usize) -> PyResult<Option<String>> {
+        if i >= self.inner.n_envs() {
+            return Err(errors::InputError::new_err(format!("env index {i} out of range ({} envs)", self.inner.n_envs())));
+        }
+        Ok(self.inner.env(i).episode().map(|e| e.to_json()))
+    }
+
+    /// Sets the curriculum stage (JSON of the stage parameters) for all envs.
+    fn set_stage(&mut self, py: Python<'_>, stage: &str) -> PyResult<()> {
+        let st: StageParams = serde_json::from_str(stage)
+            .map_err(|e| errors::to_py(coral_sim::SimError::Json { context: "stage parameters".into(), source: e }))?;
+        let inner = &mut self.inner;
+        py.detach(|| inner.set_stage(st)).py_err()
+    }
+
+    /// The reference autopilot's actions for the current state, (n_envs, 3);
+    /// the same array is reused by every call.
+    fn autopilot_actions<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let a = self.autopilot.bind(py).clone();
+        {
+            let mut w = a.readwrite();
+            let out = w.as_slice_mut().map_err(|e| errors::InputError::new_err(e.to_string()))?;
+            self.inner.autopilot_actions(&Default::default(), out).py_err()?;
+        }
+        Ok(a)
+    }
+}
+
+/// Names of the built-in town presets (the default first).
+#[pyfunction]
+fn town_presets() -> Vec<&'static str> {
+    coral_sim::town::PRESETS.to_vec()
+}
+
+/// Column names of the per-step quantity array.
+#[pyfunction]
+fn quantity_names() -> Vec<&'static str> {
+    NAMES.to_vec()
+}
+
+/// Termination reason codes and names.
+#[pyfunction]
+fn termination_reasons() -> Vec<(u8, &'static str)> {
+    TerminationReason::ALL.iter().map(|r| (*r as u8, r.name())).collect()
+}
+
+/// The observation layout for `n_lidar` bins: a list of field dicts (name,
+/// stream, offset, count, scale, lo, hi, unit, doc).
+#[pyfunction]
+#[pyo3(signature = (n_lidar = 64))]
+fn observation_layout<'py>(py: Python<'py>, n_lidar: usize) -> PyResult<Bound<'py, PyList>> {
+    let l = ObsLayout::new(n_lidar);
+    let out = PyList::empty(py);
+    let mut offset = 0;
+    for f in &l.fields {
+        let d = PyDict::new(py);
+        d.set_item("name", f.name)?;
+        d.set_item("stream", f.stream.name())?;
+        d.set_item("offset", offset)?;
+        d.set_item("count", f.count)?;
+        d.set_item("scale", f.scale)?;
+        d.set_item("lo", f.lo)?;
+        d.set_item("hi", f.hi)?;
+        d.set_item("unit", f.unit)?;
+        d.set_item("doc", f.doc)?;
+        out.append(d)?;
+        offset += f.count;
+    }
+    Ok(out)
+}
+
+/// The default environment configuration as JSON.
+#[pyfunction]
+fn default_config() -> String {
+    serde_json::to_string_pretty(&EnvConfig::default()).expect("config serializes")
+}
+
+#[pymodule]
+fn _sim(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    errors::register(m)?;
+    m.add_class::<PyWorld>()?;
+    m.add_class::<PyBatchEnv>()?;
+    m.add_function(wrap_pyfunction!(town_presets, m)?)?;
+    m.add_function(wrap_pyfunction!(quantity_names, m)?)?;
+    m.add_function(wrap_pyfunction!(termination_reasons, m)?)?;
+    m.add_function(wrap_pyfunction!(observation_layout, m)?)?;
+    m.add_function(wrap_pyfunction!(default_config, m)?)?;
+    m.add("DEFAULT_PRESET", coral_sim::town::DEFAULT_PRESET)?;
+    m.add("N_QUANTITIES", N_QUANTITIES)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

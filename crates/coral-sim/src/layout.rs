@@ -129,13 +129,12 @@ impl ObsLayout {
         let mut off = 0;
         let mut start = None;
         for f in &self.fields {
-            if f.stream == stream && start.is_none() {
-                start = Some(off);
+            match (start, f.stream == stream) {
+                (None, true) => start = Some(off),
+                (Some(s), false) => return (s, off),
+                _ => {}
             }
             off += f.count;
-            if start.is_some() && f.stream != stream {
-                return (start.unwrap(), off - f.count);
-            }
         }
         (start.unwrap_or(off), off)
     }

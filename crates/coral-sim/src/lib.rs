@@ -10,6 +10,10 @@
 //! Coordinates follow OpenDRIVE: x east, y north, headings counter-clockwise
 //! from +x in radians, distances in metres, time in seconds.
 
+pub mod agents;
+pub mod batch;
+pub mod config;
+pub mod env;
 pub mod episode;
 pub mod error;
 pub mod geom;
@@ -19,7 +23,9 @@ pub mod map;
 pub mod quantities;
 pub mod route;
 pub mod scene;
+pub mod termination;
 pub mod vehicle;
+pub mod world;
 
 #[cfg(test)]
 mod test_maps;

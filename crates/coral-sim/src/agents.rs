@@ -1,0 +1,127 @@
+//! The reference autopilot: a rule-based driver with privileged access to
+//! the route and the lights. It checks the simulator (every failure is a bug
+//! until shown otherwise), is a reference row in result tables, and drives
+//! data collection for the baselines.
+
+use serde::{Deserialize, Serialize};
+
+use crate::geom::to_local;
+use crate::map::{LightState, Map};
+use crate::route::Route;
+use crate::vehicle::{Action, Vehicle};
+
+/// What the autopilot may look at.
+pub struct AutopilotView<'a> {
+    pub route: &'a Route,
+    pub map: &'a Map,
+    /// Vehicle's distance along the route, m.
+    pub s_m: f64,
+    pub vehicle: &'a Vehicle,
+    /// State of the light at the next stop line and the route distance to it.
+    pub light: Option<(LightState, f64)>,
+}
+
+/// Tuning of the autopilot; units in the names.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AutopilotParams {
+    /// Cruise speed on straight road, capped by the lane's speed limit, m/s.
+    pub cruise_mps: f64,
+    /// Lateral acceleration allowed in curves, m/s^2.
+    pub lateral_accel_mps2: f64,
+    /// Comfortable deceleration used to plan stops, m/s^2.
+    pub comfort_decel_mps2: f64,
+    /// Stop this far before a stop line, m.
+    pub stop_margin_m: f64,
+    /// Pure-pursuit lookahead: base + gain * speed, clamped to [min, max], m.
+    pub lookahead_base_m: f64,
+    pub lookahead_gain_s: f64,
+    pub lookahead_min_m: f64,
+    pub lookahead_max_m: f64,
+    /// How far ahead curvature limits the target speed, m.
+    pub preview_m: f64,
+    /// Proportional gain from speed error to throttle / brake, 1/(m/s).
+    pub speed_gain: f64,
+}
+
+impl Default for AutopilotParams {
+    fn default() -> Self {
+        AutopilotParams {
+            cruise_mps: 8.0,
+            lateral_accel_mps2: 2.0,
+            comfort_decel_mps2: 3.0,
+            stop_margin_m: 1.5,
+            lookahead_base_m: 3.0,
+            lookahead_gain_s: 0.5,
+            lookahead_min_m: 3.0,
+            lookahead_max_m: 10.0,
+            preview_m: 25.0,
+            speed_gain: 0.5,
+        }
+    }
+}
+
+/// Computes the autopilot's action for the current state.
+pub fn autopilot_action(view: &AutopilotView<'_>, params: &AutopilotParams) -> Action {
+    let st = view.vehicle.state();
+    let vp = view.vehicle.params();
+    let route = view.route;
+    let poly = route.polyline();
+    let len = route.length_m();
+    let v = st.speed_mps;
+
+    // Pure pursuit from the rear axle towards a point a lookahead ahead.
+    let ld = (params.lookahead_base_m + params.lookahead_gain_s * v).clamp(params.lookahead_min_m, params.lookahead_max_m);
+    let rear = view.vehicle.rear_axle();
+    let s_rear = view.s_m - vp.rear_axle_to_center_m();
+    let target = poly.point_at((s_rear + ld).min(len));
+    let local = to_local(&target, &rear, st.yaw_rad);
+    let l2 = local.norm_squared().max(1e-6);
+    let curvature = 2.0 * local.y / l2;
+    let delta = (vp.wheelbase_m * curvature).atan();
+    let steer = (delta / vp.max_steer_rad).clamp(-1.0, 1.0);
+
+    // Target speed: cruise, the lane's limit, curves ahead, stops ahead.
+    let wps = &route.waypoints;
+    let i = route.next_waypoint(view.s_m).min(wps.len() - 1);
+    let limit = view.map.lane(wps[i].lane).speed_limit_mps;
+    let mut v_target = params.cruise_mps.min(limit);
+    let mut s = view.s_m;
+    while s < (view.s_m + params.preview_m).min(len) {
+        let k = route.curvature_at(s).abs();
+        if k > 1e-4 {
+            // Slow down in time for the curve: v^2 = v_c^2 + 2 a d.
+            let v_curve = (params.lateral_accel_mps2 / k).sqrt();
+            let d = (s - view.s_m).max(0.0);
+            v_target = v_target.min((v_curve * v_curve + 2.0 * params.comfort_decel_mps2 * d).sqrt());
+        }
+        s += 2.0;
+    }
+    let stop_before = |d: f64| -> f64 {
+        let room = (d - params.stop_margin_m).max(0.0);
+        (2.0 * params.comfort_decel_mps2 * room).sqrt()
+    };
+    // Stop at the goal.
+    v_target = v_target.min(stop_before(len - view.s_m + params.stop_margin_m).max(1.0));
+    if let Some((state, d)) = view.light {
+        let must_stop = match state {
+            LightState::Red => true,
+            // Stop on yellow only where a comfortable stop is still possible.
+            LightState::Yellow => v * v / (2.0 * params.comfort_decel_mps2) < d - params.stop_margin_m,
+            LightState::Green => false,
+        };
+        if must_stop && d > -0.5 {
+            v_target = v_target.min(stop_before(d));
+        }
+    }
+
+    let err = v_target - v;
+    let (throttle, brake) = if v_target < 0.05 && v < 0.5 {
+        (0.0, 1.0)
+    } else if err >= 0.0 {
+        ((params.speed_gain * err + 0.25 * (v_target / params.cruise_mps)).clamp(0.0, 1.0), 0.0)
+    } else {
+        (0.0, (-params.speed_gain * err * 0.6).clamp(0.0, 1.0))
+    };
+    Action { steer: steer as f32, throttle: throttle as f32, brake: brake as f32 }
+}

@@ -1,0 +1,297 @@
+//! Batched stepping of N environments across threads.
+//!
+//! Buffers are allocated once and written in place; each rayon worker owns
+//! disjoint rows (the envs zipped with the matching chunks of every buffer),
+//! so no locks and no unsafe. Env i draws its episodes from its own seed
+//! stream (base seed + i), which makes results bit-identical for any thread
+//! count.
+
+use std::sync::Arc;
+
+use rayon::prelude::*;
+
+use crate::config::{EnvConfig, StageParams, TerminationReason};
+use crate::env::{Env, EpisodeSummary};
+use crate::episode::EpisodeSpec;
+use crate::error::{Result, SimError};
+use crate::quantities::N_QUANTITIES;
+use crate::vehicle::Action;
+use crate::world::World;
+
+/// Where envs get their episodes.
+#[derive(Debug, Clone)]
+pub enum EpisodeSource {
+    /// Sampled at the current stage's distances; env i's k-th episode uses
+    /// seed `mix(base_seed + i, k)`.
+    Sampled { base_seed: u64 },
+    /// A fixed list (evaluation): env i plays episodes i, i + N, i + 2N, ...
+    /// and goes idle when its share is done.
+    List(Arc<Vec<EpisodeSpec>>),
+}
+
+/// Done codes written per env and step.
+pub const RUNNING: u8 = 0;
+pub const TERMINATED: u8 = 1;
+pub const TRUNCATED: u8 = 2;
+
+/// Envs per rayon task: below this, splitting costs more than it saves.
+const MIN_ENVS_PER_TASK: usize = 4;
+
+/// SplitMix64 finaliser: decorrelates consecutive seeds.
+pub fn mix(a: u64, b: u64) -> u64 {
+    let mut z = a.wrapping_add(b.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+struct Slot {
+    env: Env,
+    /// Episodes started by this env so far.
+    started: u64,
+    active: bool,
+    summary: Option<EpisodeSummary>,
+}
+
+pub struct BatchEnv {
+    slots: Vec<Slot>,
+    pool: Option<rayon::ThreadPool>,
+    source: EpisodeSource,
+    obs_dim: usize,
+    obs: Vec<f32>,
+    terminal_obs: Vec<f32>,
+    quantities: Vec<f32>,
+    done: Vec<u8>,
+    reason: Vec<u8>,
+    actions: Vec<Action>,
+}
+
+impl BatchEnv {
+    /// `threads = 0` uses rayon's global pool; 1 steps serially.
+    pub fn new(world: Arc<World>, cfg: EnvConfig, n_envs: usize, threads: usize, source: EpisodeSource) -> Result<BatchEnv> {
+        if n_envs == 0 {
+            return Err(SimError::config("n_envs", 0, "must be >= 1"));
+        }
+        if let EpisodeSource::List(l) = &source {
+            if l.is_empty() {
+                return Err(SimError::config("episodes", "[]", "episode list is empty"));
+            }
+        }
+        let pool = match threads {
+            0 => None,
+            t => Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build()
+                    .map_err(|e| SimError::config("threads", t, e.to_string()))?,
+            ),
+        };
+        let mut slots = Vec::with_capacity(n_envs);
+        for _ in 0..n_envs {
+            slots.push(Slot { env: Env::new(world.clone(), cfg.clone())?, started: 0, active: false, summary: None });
+        }
+        let obs_dim = slots[0].env.obs_dim();
+        Ok(BatchEnv {
+            slots,
+            pool,
+            source,
+            obs_dim,
+            obs: vec![0.0; n_envs * obs_dim],
+            terminal_obs: vec![0.0; n_envs * obs_dim],
+            quantities: vec![0.0; n_envs * N_QUANTITIES],
+            done: vec![RUNNING; n_envs],
+            reason: vec![0; n_envs],
+            actions: vec![Action::default(); n_envs],
+        })
+    }
+
+    pub fn n_envs(&self) -> usize {
+        self.slots.len()
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// Observation each env ended its last episode with (valid where done).
+    pub fn terminal_obs(&self) -> &[f32] {
+        &self.terminal_obs
+    }
+
+    pub fn quantities(&self) -> &[f32] {
+        &self.quantities
+    }
+
+    /// Per env: [`RUNNING`], [`TERMINATED`] or [`TRUNCATED`] for the last step.
+    pub fn done(&self) -> &[u8] {
+        &self.done
+    }
+
+    /// Per env: the [`TerminationReason`] code of the last step (0 = none).
+    pub fn reasons(&self) -> &[u8] {
+        &self.reason
+    }
+
+    /// Whether env i still has episodes to play (always, when sampling).
+    pub fn active(&self, i: usize) -> bool {
+        self.slots[i].active
+    }
+
+    /// Summary of the episode env i finished on the last step.
+    pub fn summary(&self, i: usize) -> Option<&EpisodeSummary> {
+        if self.done[i] != RUNNING {
+            self.slots[i].summary.as_ref()
+        } else {
+            None
+        }
+    }
+
+    pub fn env(&self, i: usize) -> &Env {
+        &self.slots[i].env
+    }
+
+    pub fn source(&self) -> &EpisodeSource {
+        &self.source
+    }
+
+    /// Sets every env's stage; checks it by sampling one episode so that an
+    /// impossible distance range fails here, not mid-rollout.
+    pub fn set_stage(&mut self, stage: StageParams) -> Result<()> {
+        stage.validate()?;
+        if matches!(self.source, EpisodeSource::Sampled { .. }) {
+            let mut probe = self.slots[0].env.config().clone();
+            probe.stage = stage;
+            let e = Env::new(self.slots[0].env.world().clone(), probe)?;
+            e.sample_episode(0)?;
+        }
+        for s in &mut self.slots {
+            s.env.set_stage(stage)?;
+        }
+        Ok(())
+    }
+
+    /// Restarts every env. With `seed`, sampling restarts from that base
+    /// seed (a list source restarts from its first episode).
+    pub fn reset(&mut self, seed: Option<u64>) -> Result<()> {
+        if let (Some(s), EpisodeSource::Sampled { base_seed }) = (seed, &mut self.source) {
+            *base_seed = s;
+        }
+        let source = self.source.clone();
+        let n = self.slots.len();
+        let dim = self.obs_dim;
+        self.done.fill(RUNNING);
+        self.reason.fill(0);
+        self.quantities.fill(0.0);
+        let run = |slots: &mut [Slot], obs: &mut [f32]| -> Result<()> {
+            slots
+                .par_iter_mut()
+                .zip(obs.par_chunks_mut(dim))
+                .enumerate()
+                .with_min_len(MIN_ENVS_PER_TASK)
+                .try_for_each(|(i, (slot, o))| {
+                    slot.started = 0;
+                    slot.summary = None;
+                    start_next(slot, i, n, &source, o)
+                })
+        };
+        match &self.pool {
+            Some(p) => p.install(|| run(&mut self.slots, &mut self.obs)),
+            None => run(&mut self.slots, &mut self.obs),
+        }
+    }
+
+    /// Steps every active env with its row of `actions` (n_envs x 3: steer,
+    /// throttle, brake). Every action is checked before any env moves, so a
+    /// rejected call leaves the batch as it was. Finished envs start their
+    /// next episode at once; their last observation goes to `terminal_obs`.
+    pub fn step(&mut self, actions: &[f32]) -> Result<()> {
+        let n = self.slots.len();
+        if actions.len() != 3 * n {
+            return Err(SimError::input(format!("actions have {} values, expected {} ({n} envs x 3)", actions.len(), 3 * n)));
+        }
+        for (i, a) in actions.chunks_exact(3).enumerate() {
+            let act = Action { steer: a[0], throttle: a[1], brake: a[2] };
+            self.actions[i] = act.clamped().map_err(|e| SimError::input(format!("env {i}: {e}")))?;
+        }
+        let source = self.source.clone();
+        let dim = self.obs_dim;
+        let run = |slots: &mut [Slot], obs: &mut [f32], term: &mut [f32], q: &mut [f32], done: &mut [u8], reason: &mut [u8], acts: &[Action]| -> Result<()> {
+            slots
+                .par_iter_mut()
+                .zip(obs.par_chunks_mut(dim))
+                .zip(term.par_chunks_mut(dim))
+                .zip(q.par_chunks_mut(N_QUANTITIES))
+                .zip(done.par_iter_mut())
+                .zip(reason.par_iter_mut())
+                .zip(acts.par_iter())
+                .enumerate()
+                .with_min_len(MIN_ENVS_PER_TASK)
+                .try_for_each(|(i, ((((((slot, o), t), q), d), r), a))| {
+                    *d = RUNNING;
+                    *r = 0;
+                    if !slot.active {
+                        return Ok(());
+                    }
+                    if let Some(why) = slot.env.step(*a, o, q)? {
+                        *d = if why.is_truncation() { TRUNCATED } else { TERMINATED };
+                        *r = why as u8;
+                        slot.summary = slot.env.summary();
+                        t.copy_from_slice(o);
+                        start_next(slot, i, n, &source, o)?;
+                    }
+                    Ok(())
+                })
+        };
+        match &self.pool {
+            Some(p) => p.install(|| run(&mut self.slots, &mut self.obs, &mut self.terminal_obs, &mut self.quantities, &mut self.done, &mut self.reason, &self.actions)),
+            None => run(&mut self.slots, &mut self.obs, &mut self.terminal_obs, &mut self.quantities, &mut self.done, &mut self.reason, &self.actions),
+        }
+    }
+
+    /// The reference autopilot's action for every env (n_envs x 3).
+    pub fn autopilot_actions(&self, params: &crate::agents::AutopilotParams, out: &mut [f32]) -> Result<()> {
+        if out.len() != 3 * self.slots.len() {
+            return Err(SimError::input(format!("autopilot output has {} values, expected {}", out.len(), 3 * self.slots.len())));
+        }
+        for (slot, o) in self.slots.iter().zip(out.chunks_exact_mut(3)) {
+            let a = match slot.env.autopilot_view() {
+                Some(v) if slot.active => crate::agents::autopilot_action(&v, params),
+                _ => Action::default(),
+            };
+            o.copy_from_slice(&[a.steer, a.throttle, a.brake]);
+        }
+        Ok(())
+    }
+}
+
+/// Starts env i's next episode, or marks it idle when its list share is done.
+fn start_next(slot: &mut Slot, i: usize, n: usize, source: &EpisodeSource, obs: &mut [f32]) -> Result<()> {
+    let k = slot.started;
+    let episode = match source {
+        EpisodeSource::Sampled { base_seed } => {
+            let seed = mix(base_seed.wrapping_add(i as u64), k);
+            Some(slot.env.sample_episode(seed)?)
+        }
+        EpisodeSource::List(list) => list.get(i + k as usize * n).cloned(),
+    };
+    match episode {
+        Some(ep) => {
+            slot.started += 1;
+            slot.active = true;
+            slot.env.reset(ep, obs)
+        }
+        None => {
+            slot.active = false;
+            Ok(())
+        }
+    }
+}
+
+/// Name of a reason code written by [`BatchEnv::reasons`].
+pub fn reason_from_code(code: u8) -> Option<TerminationReason> {
+    TerminationReason::ALL.into_iter().find(|r| *r as u8 == code)
+}

@@ -1,0 +1,264 @@
+//! Typed environment configuration, with units in every name. Deserialized
+//! from JSON with unknown keys rejected, so a typo is an error rather than a
+//! silently ignored setting.
+
+use serde::{Deserialize, Serialize};
+
+use crate::episode::SamplerConfig;
+use crate::error::{Result, SimError};
+use crate::lidar::LidarConfig;
+use crate::vehicle::VehicleParams;
+
+/// How episodes end: the paper's training criteria (stage tolerances) or its
+/// fixed evaluation criteria.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    Train,
+    Eval,
+}
+
+/// Consecutive-step tolerances before a violation ends a training episode;
+/// `None` = criterion inactive (the paper's termination table, "-").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Tolerances {
+    pub sidewalk_steps: Option<u32>,
+    pub off_road_steps: Option<u32>,
+    pub off_route_steps: Option<u32>,
+    pub opposite_lane_steps: Option<u32>,
+    pub stuck_steps: Option<u32>,
+}
+
+impl Tolerances {
+    /// No criterion active.
+    pub const NONE: Tolerances = Tolerances {
+        sidewalk_steps: None,
+        off_road_steps: None,
+        off_route_steps: None,
+        opposite_lane_steps: None,
+        stuck_steps: None,
+    };
+}
+
+/// The adaptive off-route criterion: the allowed deviation grows with lane
+/// width, curvature and junctions; moderate excess counts after a patience,
+/// beyond `immediate_lane_widths` lane widths at once.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OffRouteParams {
+    /// Allowance beyond half the lane width, m.
+    pub margin_m: f64,
+    /// Extra allowance on the tightest curves (scaled by clip(12 |kappa|, 0, 1)), m.
+    pub curvature_margin_m: f64,
+    /// Extra allowance inside junctions, m.
+    pub junction_margin_m: f64,
+    /// Steps a moderate deviation may last before it counts as off route.
+    pub patience_steps: u32,
+    /// Deviation (in lane widths) that counts at once.
+    pub immediate_lane_widths: f64,
+}
+
+/// What a curriculum stage sets in the simulator.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageParams {
+    pub d_min_m: f64,
+    pub d_max_m: f64,
+    pub tolerances: Tolerances,
+    pub off_route: OffRouteParams,
+}
+
+impl Default for StageParams {
+    /// A neutral setting (100-150 m, no training terminations); the paper's
+    /// per-stage values come from `configs/`, not from code.
+    fn default() -> Self {
+        StageParams {
+            d_min_m: 100.0,
+            d_max_m: 150.0,
+            tolerances: Tolerances::NONE,
+            off_route: OffRouteParams {
+                margin_m: 1.0,
+                curvature_margin_m: 1.0,
+                junction_margin_m: 1.0,
+                patience_steps: 10,
+                immediate_lane_widths: 1.5,
+            },
+        }
+    }
+}
+
+impl StageParams {
+    pub fn validate(&self) -> Result<()> {
+        let d = |field: &str, v: f64| -> Result<()> {
+            if !v.is_finite() || v < 0.0 {
+                return Err(SimError::config(field, v, "must be finite and >= 0"));
+            }
+            Ok(())
+        };
+        d("stage.d_min_m", self.d_min_m)?;
+        d("stage.d_max_m", self.d_max_m)?;
+        if self.d_max_m <= 0.0 || self.d_min_m > self.d_max_m {
+            return Err(SimError::config(
+                "stage.d_max_m",
+                self.d_max_m,
+                format!("must be > 0 and >= d_min_m ({})", self.d_min_m),
+            ));
+        }
+        let o = &self.off_route;
+        d("stage.off_route.margin_m", o.margin_m)?;
+        d("stage.off_route.curvature_margin_m", o.curvature_margin_m)?;
+        d("stage.off_route.junction_margin_m", o.junction_margin_m)?;
+        if !(o.immediate_lane_widths.is_finite() && o.immediate_lane_widths > 0.0) {
+            return Err(SimError::config("stage.off_route.immediate_lane_widths", o.immediate_lane_widths, "must be > 0"));
+        }
+        Ok(())
+    }
+}
+
+/// Everything one environment needs besides its world.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    pub mode: Mode,
+    pub stage: StageParams,
+    /// Episode step limit (truncation), steps at 20 Hz.
+    pub max_steps: u32,
+    /// Goal reached within this distance of the final waypoint, m.
+    pub goal_radius_m: f64,
+    /// Red-light stop zone before a stop line, m.
+    pub stop_zone_m: f64,
+    /// Below this speed the vehicle counts as stuck, m/s.
+    pub stuck_speed_mps: f64,
+    /// Evaluation-mode stuck termination, steps.
+    pub eval_stuck_steps: u32,
+    /// Obstacles lower than this do not collide (curbs are 0.15 m: the car
+    /// mounts them, as in CARLA), m.
+    pub collision_min_height_m: f64,
+    pub vehicle: VehicleParams,
+    pub lidar: LidarConfig,
+    pub sampler: SamplerConfig,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            mode: Mode::Train,
+            stage: StageParams::default(),
+            max_steps: 5000,
+            goal_radius_m: 3.0,
+            stop_zone_m: 20.0,
+            stuck_speed_mps: 0.15,
+            eval_stuck_steps: 600,
+            collision_min_height_m: 0.3,
+            vehicle: VehicleParams::default(),
+            lidar: LidarConfig::default(),
+            sampler: SamplerConfig::default(),
+        }
+    }
+}
+
+impl EnvConfig {
+    pub fn from_json(s: &str) -> Result<EnvConfig> {
+        let c: EnvConfig = serde_json::from_str(s)
+            .map_err(|e| SimError::Json { context: "environment config".into(), source: e })?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        self.stage.validate()?;
+        self.vehicle.validate()?;
+        self.lidar.validate()?;
+        if self.max_steps == 0 {
+            return Err(SimError::config("max_steps", 0, "must be >= 1"));
+        }
+        for (f, v) in [
+            ("goal_radius_m", self.goal_radius_m),
+            ("stop_zone_m", self.stop_zone_m),
+            ("stuck_speed_mps", self.stuck_speed_mps),
+            ("collision_min_height_m", self.collision_min_height_m),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(SimError::config(f, v, "must be finite and > 0"));
+            }
+        }
+        if self.eval_stuck_steps == 0 {
+            return Err(SimError::config("eval_stuck_steps", 0, "must be >= 1"));
+        }
+        Ok(())
+    }
+}
+
+/// Why an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[repr(u8)]
+pub enum TerminationReason {
+    Goal = 1,
+    Collision = 2,
+    Sidewalk = 3,
+    OffRoad = 4,
+    OffRoute = 5,
+    OppositeLane = 6,
+    Stuck = 7,
+    /// Step limit reached: a truncation, not a terminal state.
+    Timeout = 8,
+}
+
+impl TerminationReason {
+    pub const ALL: [TerminationReason; 8] = [
+        TerminationReason::Goal,
+        TerminationReason::Collision,
+        TerminationReason::Sidewalk,
+        TerminationReason::OffRoad,
+        TerminationReason::OffRoute,
+        TerminationReason::OppositeLane,
+        TerminationReason::Stuck,
+        TerminationReason::Timeout,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            TerminationReason::Goal => "goal",
+            TerminationReason::Collision => "collision",
+            TerminationReason::Sidewalk => "sidewalk",
+            TerminationReason::OffRoad => "off_road",
+            TerminationReason::OffRoute => "off_route",
+            TerminationReason::OppositeLane => "opposite_lane",
+            TerminationReason::Stuck => "stuck",
+            TerminationReason::Timeout => "timeout",
+        }
+    }
+
+    pub fn is_truncation(self) -> bool {
+        self == TerminationReason::Timeout
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_keys_are_rejected() {
+        let e = EnvConfig::from_json(r#"{"max_stepz": 10}"#).unwrap_err().to_string();
+        assert!(e.contains("max_stepz"), "{e}");
+        let c = EnvConfig::from_json(r#"{"max_steps": 10, "mode": "eval"}"#).unwrap();
+        assert_eq!(c.max_steps, 10);
+        assert_eq!(c.mode, Mode::Eval);
+    }
+
+    #[test]
+    fn bad_values_name_the_field() {
+        let mut c = EnvConfig::default();
+        c.stage.d_min_m = 50.0;
+        c.stage.d_max_m = 20.0;
+        assert!(c.validate().unwrap_err().to_string().contains("stage.d_max_m"));
+        let mut c = EnvConfig::default();
+        c.stage.d_min_m = -1.0;
+        assert!(c.validate().unwrap_err().to_string().contains("stage.d_min_m"));
+        let c = EnvConfig { goal_radius_m: f64::NAN, ..Default::default() };
+        assert!(c.validate().unwrap_err().to_string().contains("goal_radius_m"));
+    }
+}

@@ -1,0 +1,560 @@
+//! One driving environment: the ego vehicle on a route in a shared world,
+//! its sensors, per-step events and termination.
+//!
+//! `step` is the hot path of everything: it allocates nothing, makes one
+//! lane-index query, one junction query, one collision query and one LiDAR
+//! scan, and writes its observation and quantity rows in place.
+
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{EnvConfig, StageParams, TerminationReason};
+use crate::episode::EpisodeSpec;
+use crate::error::Result;
+use crate::geom::{to_local, wrap_angle, Vec2};
+use crate::layout::{off, scale, N_WAYPOINTS};
+use crate::lidar::Lidar;
+use crate::map::{LaneHit, LaneId, LaneType, LightState};
+use crate::quantities::{Q, N_QUANTITIES};
+use crate::termination::{self, Counters};
+use crate::vehicle::{Action, Vehicle};
+use crate::world::World;
+
+/// A stop line on the route: where (route distance) and which light.
+#[derive(Debug, Clone, Copy)]
+struct RouteStop {
+    distance_m: f64,
+    trigger_length_m: f64,
+    light: u32,
+}
+
+/// What an episode amounted to; reported once, when it ends.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    pub seed: u64,
+    pub reason: TerminationReason,
+    pub steps: u32,
+    pub success: bool,
+    pub collision: bool,
+    pub d0_m: f64,
+    pub d_final_m: f64,
+    /// 1 - d_final / d0, in [0, 1].
+    pub route_completion: f64,
+    /// Mean |e_lat| over the episode's steps, m.
+    pub mean_lateral_m: f64,
+    pub lane_invasions: u32,
+    pub off_route_steps: u32,
+    pub red_encounters: u32,
+    pub red_violations: u32,
+}
+
+/// Light state as the quantity code (0 none, 1 green, 2 yellow, 3 red).
+fn light_code(s: Option<LightState>) -> f32 {
+    match s {
+        None => 0.0,
+        Some(LightState::Green) => 1.0,
+        Some(LightState::Yellow) => 2.0,
+        Some(LightState::Red) => 3.0,
+    }
+}
+
+pub struct Env {
+    world: Arc<World>,
+    cfg: EnvConfig,
+    vehicle: Vehicle,
+    lidar: Lidar,
+    episode: Option<EpisodeSpec>,
+    stops: Vec<RouteStop>,
+    hits: Vec<LaneHit>,
+    // Route tracking.
+    route_seg: usize,
+    s_m: f64,
+    remaining_m: f64,
+    next_stop: usize,
+    // Lane tracking for invasions and the opposite lane.
+    lane: Option<LaneId>,
+    // Consecutive-step counters.
+    sidewalk_steps: u32,
+    off_road_steps: u32,
+    off_route_steps: u32,
+    off_route_pending: u32,
+    opposite_steps: u32,
+    stuck_steps: u32,
+    // Red light at the next stop line.
+    red_met: bool,
+    // Episode statistics.
+    step: u32,
+    time_s: f64,
+    lane_invasions: u32,
+    off_route_total: u32,
+    red_encounters: u32,
+    red_violations: u32,
+    sum_abs_lateral: f64,
+    done: Option<TerminationReason>,
+}
+
+impl Env {
+    pub fn new(world: Arc<World>, cfg: EnvConfig) -> Result<Env> {
+        cfg.validate()?;
+        let vehicle = Vehicle::new(cfg.vehicle)?;
+        let lidar = Lidar::new(cfg.lidar)?;
+        Ok(Env {
+            world,
+            vehicle,
+            lidar,
+            cfg,
+            episode: None,
+            stops: Vec::with_capacity(16),
+            hits: Vec::with_capacity(16),
+            route_seg: 0,
+            s_m: 0.0,
+            remaining_m: 0.0,
+            next_stop: 0,
+            lane: None,
+            sidewalk_steps: 0,
+            off_road_steps: 0,
+            off_route_steps: 0,
+            off_route_pending: 0,
+            opposite_steps: 0,
+            stuck_steps: 0,
+            red_met: false,
+            step: 0,
+            time_s: 0.0,
+            lane_invasions: 0,
+            off_route_total: 0,
+            red_encounters: 0,
+            red_violations: 0,
+            sum_abs_lateral: 0.0,
+            done: None,
+        })
+    }
+
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+
+    pub fn world(&self) -> &Arc<World> {
+        &self.world
+    }
+
+    pub fn vehicle(&self) -> &Vehicle {
+        &self.vehicle
+    }
+
+    pub fn episode(&self) -> Option<&EpisodeSpec> {
+        self.episode.as_ref()
+    }
+
+    /// Dimension of the observation row.
+    pub fn obs_dim(&self) -> usize {
+        off::LIDAR + self.cfg.lidar.n_bins
+    }
+
+    /// Sets the curriculum stage's parameters for episodes from now on
+    /// (tolerances apply at once; distances at the next sampled episode).
+    pub fn set_stage(&mut self, stage: StageParams) -> Result<()> {
+        stage.validate()?;
+        self.cfg.stage = stage;
+        Ok(())
+    }
+
+    /// Samples an episode at the current stage's distances.
+    pub fn sample_episode(&self, seed: u64) -> Result<EpisodeSpec> {
+        let sampler = crate::episode::EpisodeSampler::new(&self.world.map, self.cfg.sampler)?;
+        sampler.sample(seed, self.cfg.stage.d_min_m, self.cfg.stage.d_max_m)
+    }
+
+    /// Starts `episode` and writes the first observation into `obs`.
+    pub fn reset(&mut self, episode: EpisodeSpec, obs: &mut [f32]) -> Result<()> {
+        episode.check_map(&self.world.map)?;
+        let map = &self.world.map;
+        self.stops.clear();
+        let wps = &episode.route.waypoints;
+        for w in wps.windows(2) {
+            let (a, b) = (&w[0], &w[1]);
+            let Some((light, stop)) = map.stop_on_lane(a.lane) else { continue };
+            let passes = a.s_lane_m < stop.s && (b.lane != a.lane || b.s_lane_m >= stop.s);
+            if passes {
+                let d = (a.distance_m + (stop.s - a.s_lane_m)).min(b.distance_m);
+                if self.stops.last().is_none_or(|l| (l.distance_m - d).abs() > 1e-6) {
+                    self.stops.push(RouteStop { distance_m: d, trigger_length_m: stop.trigger_length_m, light: light.id });
+                }
+            }
+        }
+        self.vehicle.reset(Vec2::new(episode.start.x, episode.start.y), episode.start.yaw_rad, 0.0)?;
+        self.route_seg = 0;
+        let p = self.vehicle.state().position;
+        let proj = episode.route.track(&p, 0);
+        self.route_seg = proj.segment;
+        self.s_m = proj.s;
+        self.remaining_m = episode.route.length_m() - proj.s;
+        self.next_stop = self.stops.partition_point(|s| s.distance_m <= self.s_m);
+        self.lane = Some(episode.start_lane);
+        self.sidewalk_steps = 0;
+        self.off_road_steps = 0;
+        self.off_route_steps = 0;
+        self.off_route_pending = 0;
+        self.opposite_steps = 0;
+        self.stuck_steps = 0;
+        self.red_met = false;
+        self.step = 0;
+        self.time_s = 0.0;
+        self.lane_invasions = 0;
+        self.off_route_total = 0;
+        self.red_encounters = 0;
+        self.red_violations = 0;
+        self.sum_abs_lateral = 0.0;
+        self.done = None;
+        self.episode = Some(episode);
+        self.write_obs(obs)
+    }
+
+    /// State of the light at the next stop line and the route distance to
+    /// that stop line.
+    fn light_ahead(&self) -> Option<(LightState, f64, &RouteStop)> {
+        let stop = self.stops.get(self.next_stop)?;
+        let ep = self.episode.as_ref()?;
+        let light = &self.world.map.lights()[stop.light as usize];
+        let ctrl = &self.world.map.controllers()[light.controller as usize];
+        let t = self.time_s + ep.light_offsets_s[light.controller as usize];
+        Some((ctrl.state(light.group, t), stop.distance_m - self.s_m, stop))
+    }
+
+    /// Advances one step with `action`; writes the new observation and the
+    /// step's quantities. Returns the termination reason if the episode ended.
+    pub fn step(&mut self, action: Action, obs: &mut [f32], q: &mut [f32]) -> Result<Option<TerminationReason>> {
+        debug_assert_eq!(q.len(), N_QUANTITIES);
+        let Some(ep) = self.episode.as_ref() else {
+            return Err(crate::SimError::episode("step before reset"));
+        };
+        if self.done.is_some() {
+            return Err(crate::SimError::episode("step after the episode ended; reset first"));
+        }
+        self.vehicle.step(action)?;
+        self.step += 1;
+        self.time_s += self.cfg.vehicle.dt_s;
+        let world = &*self.world;
+        let map = &world.map;
+        let st = *self.vehicle.state();
+        let p = st.position;
+        let route = &ep.route;
+
+        // Route progress.
+        let prev_s = self.s_m;
+        let proj = route.track(&p, self.route_seg);
+        self.route_seg = proj.segment;
+        self.s_m = proj.s;
+        let remaining = (route.length_m() - proj.s).max(0.0);
+        let progress = self.remaining_m - remaining;
+        self.remaining_m = remaining;
+        let e_lat = proj.t;
+        let route_heading = route.polyline().heading_at(proj.s);
+        let heading_error = wrap_angle(st.yaw_rad - route_heading);
+        let curvature = route.curvature_at(proj.s);
+        let wps = &route.waypoints;
+        let seg_wp = &wps[proj.segment.min(wps.len() - 1)];
+        let route_lane = map.lane(seg_wp.lane);
+        let lane_width = route_lane.width_at(seg_wp.s_lane_m);
+        let next_wp = &wps[route.next_waypoint(proj.s).min(wps.len() - 1)];
+        let to_wp = to_local(&Vec2::new(next_wp.x, next_wp.y), &p, st.yaw_rad);
+        let wp_angle = to_wp.y.atan2(to_wp.x);
+
+        // What lies under the vehicle centre.
+        self.hits.clear();
+        map.lanes_at(&p, &mut self.hits);
+        let junction = map.junction_at(&p);
+        let mut on_driving = junction.is_some();
+        let mut on_sidewalk = false;
+        let mut on_same_dir = false;
+        let mut on_opposite = false;
+        let mut best_lane: Option<(LaneId, f64, f64)> = None;
+        for h in &self.hits {
+            let lane = map.lane(h.lane);
+            match lane.kind {
+                LaneType::Driving => {
+                    on_driving = true;
+                    let dh = wrap_angle(lane.centerline.heading_at(h.s) - st.yaw_rad).abs();
+                    if dh < std::f64::consts::FRAC_PI_2 {
+                        on_same_dir = true;
+                    } else if lane.junction.is_none() {
+                        on_opposite = true;
+                    }
+                    if best_lane.is_none_or(|b| dh < b.1) {
+                        best_lane = Some((h.lane, dh, h.t));
+                    }
+                }
+                LaneType::Sidewalk => on_sidewalk = true,
+                _ => {}
+            }
+        }
+        let in_junction = junction.is_some() || route_lane.junction.is_some();
+        let sidewalk = on_sidewalk && !on_driving;
+        let off_road = !on_driving && !on_sidewalk;
+        let opposite = on_opposite && !on_same_dir && junction.is_none();
+
+        // Lane invasions: the centre leaving its lane sideways across a
+        // painted mark counts once; moving on to a successor does not.
+        let mut invasions = 0u32;
+        let still_in = self.lane.is_some_and(|l| self.hits.iter().any(|h| h.lane == l));
+        if !still_in {
+            let new_lane = best_lane.map(|b| b.0);
+            match self.lane {
+                Some(cur) => {
+                    let lane = map.lane(cur);
+                    let longitudinal = new_lane.is_some_and(|n| lane.successors.contains(&n) || lane.predecessors.contains(&n));
+                    if !longitudinal {
+                        let fr = lane.frame(&p);
+                        let inside_s = fr.s > 1e-3 && fr.s < lane.length() - 1e-3;
+                        if inside_s {
+                            let mark = if fr.t > 0.0 { lane.left_mark } else { lane.right_mark };
+                            invasions += mark.is_painted() as u32;
+                        }
+                    }
+                }
+                None => {
+                    if let Some((n, _, t)) = best_lane {
+                        let lane = map.lane(n);
+                        let mark = if t > 0.0 { lane.left_mark } else { lane.right_mark };
+                        invasions += mark.is_painted() as u32;
+                    }
+                }
+            }
+            self.lane = new_lane;
+        }
+        self.lane_invasions += invasions;
+
+        // Collision of the footprint with anything tall enough.
+        let fp = self.vehicle.footprint();
+        let collision = world
+            .scene
+            .first_overlap(fp.center, fp.half_length_m, fp.half_width_m, fp.yaw_rad, self.cfg.collision_min_height_m)
+            .is_some();
+
+        // Traffic light at the next stop line on the route.
+        let mut red_violation = false;
+        let mut red_encounter = false;
+        let mut red_resume = false;
+        let mut light_state = None;
+        let mut light_distance = -1.0;
+        let mut stop_distance = -1.0;
+        let mut in_stop_zone = false;
+        while let Some(stop) = self.stops.get(self.next_stop).copied() {
+            if !(prev_s < stop.distance_m && self.s_m >= stop.distance_m) {
+                break;
+            }
+            // Crossed this stop line during the step: judge by the state now.
+            let (state, _, _) = self.light_ahead().expect("stop exists");
+            if state == LightState::Red {
+                red_violation = true;
+                self.red_violations += 1;
+                if !self.red_met {
+                    red_encounter = true;
+                    self.red_encounters += 1;
+                }
+            } else if self.red_met {
+                red_resume = true;
+            }
+            self.next_stop += 1;
+            self.red_met = false;
+        }
+        if let Some((state, d_stop, stop)) = self.light_ahead() {
+            light_state = Some(state);
+            stop_distance = d_stop;
+            light_distance = (d_stop - stop.trigger_length_m).max(0.0);
+            in_stop_zone = state == LightState::Red && d_stop <= self.cfg.stop_zone_m;
+            if in_stop_zone && !self.red_met {
+                self.red_met = true;
+                red_encounter = true;
+                self.red_encounters += 1;
+            }
+        }
+
+        // Adaptive off-route criterion.
+        let dev = e_lat.abs();
+        let o = &self.cfg.stage.off_route;
+        let k_hat = (12.0 * curvature.abs()).clamp(0.0, 1.0);
+        let allowed = 0.5 * lane_width
+            + o.margin_m
+            + o.curvature_margin_m * k_hat
+            + if in_junction { o.junction_margin_m } else { 0.0 };
+        let off_route = if dev > o.immediate_lane_widths * lane_width {
+            self.off_route_pending = o.patience_steps + 1;
+            true
+        } else if dev > allowed {
+            self.off_route_pending += 1;
+            self.off_route_pending > o.patience_steps
+        } else {
+            self.off_route_pending = 0;
+            false
+        };
+
+        // Counters.
+        let bump = |c: &mut u32, on: bool| *c = if on { *c + 1 } else { 0 };
+        bump(&mut self.sidewalk_steps, sidewalk);
+        bump(&mut self.off_road_steps, off_road);
+        bump(&mut self.off_route_steps, off_route);
+        bump(&mut self.opposite_steps, opposite);
+        // Waiting at a red light inside the stop zone is not being stuck.
+        bump(&mut self.stuck_steps, st.speed_mps < self.cfg.stuck_speed_mps && !in_stop_zone);
+        self.off_route_total += off_route as u32;
+        self.sum_abs_lateral += dev;
+
+        let last = wps.last().expect("route has waypoints");
+        let goal_reached = (p - Vec2::new(last.x, last.y)).norm() <= self.cfg.goal_radius_m;
+
+        let counters = Counters {
+            sidewalk: self.sidewalk_steps,
+            off_road: self.off_road_steps,
+            off_route: self.off_route_steps,
+            opposite_lane: self.opposite_steps,
+            stuck: self.stuck_steps,
+            steps: self.step,
+        };
+        let reason = termination::check(&self.cfg, goal_reached, collision, &counters);
+        self.done = reason;
+
+        let a = st.applied;
+        q[Q::Speed as usize] = st.speed_mps as f32;
+        q[Q::Steer as usize] = a.steer;
+        q[Q::Throttle as usize] = a.throttle;
+        q[Q::Brake as usize] = a.brake;
+        q[Q::SteerAngle as usize] = st.steer_rad as f32;
+        q[Q::Accel as usize] = st.accel_mps2 as f32;
+        q[Q::Collision as usize] = collision as u8 as f32;
+        q[Q::LaneInvasions as usize] = invasions as f32;
+        q[Q::Sidewalk as usize] = sidewalk as u8 as f32;
+        q[Q::OffRoad as usize] = off_road as u8 as f32;
+        q[Q::OffRoute as usize] = off_route as u8 as f32;
+        q[Q::OppositeLane as usize] = opposite as u8 as f32;
+        q[Q::SidewalkSteps as usize] = self.sidewalk_steps as f32;
+        q[Q::OffRoadSteps as usize] = self.off_road_steps as f32;
+        q[Q::OffRouteSteps as usize] = self.off_route_steps as f32;
+        q[Q::OppositeLaneSteps as usize] = self.opposite_steps as f32;
+        q[Q::StuckSteps as usize] = self.stuck_steps as f32;
+        q[Q::LightState as usize] = light_code(light_state);
+        q[Q::LightDistance as usize] = light_distance as f32;
+        q[Q::StopLineDistance as usize] = stop_distance as f32;
+        q[Q::InStopZone as usize] = in_stop_zone as u8 as f32;
+        q[Q::RedViolation as usize] = red_violation as u8 as f32;
+        q[Q::RedEncounter as usize] = red_encounter as u8 as f32;
+        q[Q::RedResume as usize] = red_resume as u8 as f32;
+        q[Q::RouteRemaining as usize] = remaining as f32;
+        q[Q::Progress as usize] = progress as f32;
+        q[Q::RouteInitial as usize] = route.length_m() as f32;
+        q[Q::LateralDeviation as usize] = e_lat as f32;
+        q[Q::HeadingError as usize] = heading_error as f32;
+        q[Q::RouteAlignment as usize] = heading_error.cos() as f32;
+        q[Q::WaypointAngle as usize] = wp_angle as f32;
+        q[Q::Curvature as usize] = curvature as f32;
+        q[Q::LaneWidth as usize] = lane_width as f32;
+        q[Q::InJunction as usize] = in_junction as u8 as f32;
+        q[Q::GoalReached as usize] = goal_reached as u8 as f32;
+        q[Q::EpisodeStep as usize] = self.step as f32;
+
+        self.write_obs(obs)?;
+        Ok(reason)
+    }
+
+    /// The summary of the episode that just ended (None while it runs).
+    pub fn summary(&self) -> Option<EpisodeSummary> {
+        let reason = self.done?;
+        let ep = self.episode.as_ref()?;
+        let d0 = ep.route.length_m();
+        Some(EpisodeSummary {
+            seed: ep.seed,
+            reason,
+            steps: self.step,
+            success: reason == TerminationReason::Goal,
+            collision: reason == TerminationReason::Collision,
+            d0_m: d0,
+            d_final_m: self.remaining_m,
+            route_completion: if d0 > 0.0 { (1.0 - self.remaining_m / d0).clamp(0.0, 1.0) } else { 1.0 },
+            mean_lateral_m: if self.step > 0 { self.sum_abs_lateral / self.step as f64 } else { 0.0 },
+            lane_invasions: self.lane_invasions,
+            off_route_steps: self.off_route_total,
+            red_encounters: self.red_encounters,
+            red_violations: self.red_violations,
+        })
+    }
+
+    /// Writes the observation of the current state (layout in [`crate::layout`]).
+    fn write_obs(&mut self, obs: &mut [f32]) -> Result<()> {
+        let dim = self.obs_dim();
+        if obs.len() != dim {
+            return Err(crate::SimError::input(format!("observation buffer has {} values, expected {dim}", obs.len())));
+        }
+        let ep = self.episode.as_ref().expect("episode set before writing observations");
+        let st = *self.vehicle.state();
+        let p = st.position;
+        let route = &ep.route;
+        let wps = &route.waypoints;
+        let clip = |v: f64, lo: f64, hi: f64| v.clamp(lo, hi) as f32;
+
+        obs[off::SPEED] = clip(st.speed_mps / scale::SPEED_MPS, 0.0, 3.0);
+        obs[off::STEER] = st.applied.steer;
+        obs[off::THROTTLE] = st.applied.throttle;
+        obs[off::BRAKE] = st.applied.brake;
+
+        let first = route.next_waypoint(self.s_m);
+        for k in 0..N_WAYPOINTS {
+            let w = &wps[(first + k).min(wps.len() - 1)];
+            let l = to_local(&Vec2::new(w.x, w.y), &p, st.yaw_rad);
+            obs[off::WAYPOINTS + 2 * k] = clip(l.x / scale::WAYPOINT_M, -3.0, 3.0);
+            obs[off::WAYPOINTS + 2 * k + 1] = clip(l.y / scale::WAYPOINT_M, -3.0, 3.0);
+        }
+        let proj = route.track(&p, self.route_seg);
+        obs[off::LATERAL] = clip(proj.t / scale::LATERAL_M, -3.0, 3.0);
+        let last = wps.last().expect("route has waypoints");
+        let g = to_local(&Vec2::new(last.x, last.y), &p, st.yaw_rad);
+        obs[off::GOAL_X] = clip(g.x / scale::GOAL_M, -2.0, 2.0);
+        obs[off::GOAL_Y] = clip(g.y / scale::GOAL_M, -2.0, 2.0);
+        obs[off::GOAL_DIST] = clip(self.remaining_m / scale::GOAL_M, 0.0, 2.0);
+        let he = wrap_angle(st.yaw_rad - route.polyline().heading_at(proj.s));
+        obs[off::ALIGN] = he.cos() as f32;
+        obs[off::CURV] = clip(route.curvature_at(proj.s) * scale::CURVATURE_M, -1.0, 1.0);
+
+        let (mut red, mut yellow, mut green, mut dist, mut zone) = (0.0, 0.0, 0.0, 1.0, 0.0);
+        if let Some((state, d_stop, stop)) = self.light_ahead() {
+            let d_trig = (d_stop - stop.trigger_length_m).max(0.0);
+            if d_trig <= scale::LIGHT_M {
+                match state {
+                    LightState::Red => red = 1.0,
+                    LightState::Yellow => yellow = 1.0,
+                    LightState::Green => green = 1.0,
+                }
+                dist = (d_trig / scale::LIGHT_M) as f32;
+            }
+            if state == LightState::Red && d_stop <= self.cfg.stop_zone_m {
+                zone = 1.0;
+            }
+        }
+        obs[off::RED] = red;
+        obs[off::YELLOW] = yellow;
+        obs[off::GREEN] = green;
+        obs[off::LIGHT_DIST] = dist;
+        obs[off::STOP_ZONE] = zone;
+
+        if self.cfg.lidar.n_bins > 0 {
+            let fp_yaw = st.yaw_rad;
+            self.lidar.scan(&self.world.scene, p, fp_yaw, &mut obs[off::LIDAR..])?;
+        }
+        Ok(())
+    }
+
+    /// Privileged view for the reference autopilot.
+    pub fn autopilot_view(&self) -> Option<crate::agents::AutopilotView<'_>> {
+        let ep = self.episode.as_ref()?;
+        let light = self.light_ahead().map(|(s, d, _)| (s, d));
+        Some(crate::agents::AutopilotView {
+            route: &ep.route,
+            map: &self.world.map,
+            s_m: self.s_m,
+            vehicle: &self.vehicle,
+            light,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,308 @@
+//! Events, sensors and termination on hand-built maps, where the right
+//! answer is known.
+
+use std::sync::Arc;
+
+use super::*;
+use crate::config::{Mode, Tolerances};
+use crate::episode::{EpisodeSpec, Pose};
+use crate::geom::Vec2;
+use crate::map::MapSpec;
+use crate::route::RoutePlanner;
+use crate::scene::{Obstacle, ObstacleClass, ObstacleShape};
+use crate::test_maps::{self, lane_at, NetOpts};
+
+/// An episode from `from` to `to` (points on driving lanes heading
+/// `heading`), with the start yaw turned by `yaw_offset`.
+fn episode(world: &World, from: Vec2, to: Vec2, heading: f64, yaw_offset: f64, offsets: Vec<f64>) -> EpisodeSpec {
+    let map = &world.map;
+    let (sl, ss) = lane_at(map, from, heading);
+    let (gl, gs) = lane_at(map, to, heading);
+    let route = RoutePlanner::new(map).plan((sl, ss), (gl, gs), 2.0).expect("route");
+    let w0 = route.waypoints[0].clone();
+    let wn = route.waypoints.last().unwrap().clone();
+    EpisodeSpec {
+        map: map.name.clone(),
+        seed: 0,
+        start: Pose { x: w0.x, y: w0.y, yaw_rad: w0.heading_rad + yaw_offset },
+        start_lane: sl,
+        start_s_m: ss,
+        goal: Pose { x: wn.x, y: wn.y, yaw_rad: wn.heading_rad },
+        goal_lane: gl,
+        goal_s_m: gs,
+        light_offsets_s: if offsets.is_empty() { vec![0.0; map.controllers().len()] } else { offsets },
+        d_min_m: 0.0,
+        d_max_m: route.length_m() + 1.0,
+        route,
+    }
+}
+
+fn world(spec: MapSpec, obstacles: Vec<Obstacle>) -> Arc<World> {
+    Arc::new(World::new(spec, obstacles).expect("world builds"))
+}
+
+struct Run {
+    env: Env,
+    obs: Vec<f32>,
+    q: Vec<f32>,
+}
+
+impl Run {
+    fn new(world: &Arc<World>, cfg: EnvConfig, ep: EpisodeSpec) -> Run {
+        let mut env = Env::new(world.clone(), cfg).unwrap();
+        let mut obs = vec![0.0; env.obs_dim()];
+        env.reset(ep, &mut obs).unwrap();
+        Run { env, obs, q: vec![0.0; N_QUANTITIES] }
+    }
+
+    fn step(&mut self, steer: f32, throttle: f32, brake: f32) -> Option<TerminationReason> {
+        self.env.step(Action { steer, throttle, brake }, &mut self.obs, &mut self.q).unwrap()
+    }
+
+    fn q(&self, k: Q) -> f32 {
+        self.q[k as usize]
+    }
+}
+
+/// Holds about `v` m/s with a proportional throttle.
+fn cruise(r: &Run, v: f64) -> f32 {
+    (0.5 * (v - r.env.vehicle().state().speed_mps)).clamp(0.0, 1.0) as f32
+}
+
+#[test]
+fn crossing_a_broken_line_is_one_invasion_and_the_centre_line_another() {
+    // Two lanes per direction: eastbound lanes at y = -1.75 (inner) and
+    // y = -5.25 (outer). Start in the outer lane angled 4 degrees left.
+    let w = world(test_maps::straight_road(400.0, 2), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -5.25), Vec2::new(380.0, -5.25), 0.0, 4f64.to_radians(), vec![]);
+    let mut r = Run::new(&w, EnvConfig::default(), ep);
+    let mut total = 0.0;
+    let mut opposite_seen = false;
+    for _ in 0..2000 {
+        let thr = cruise(&r, 6.0);
+        r.step(0.0, thr, 0.0);
+        total += r.q(Q::LaneInvasions);
+        let y = r.env.vehicle().state().position.y;
+        if y < -1.75 + 0.5 && y > -3.5 + 0.1 {
+            // In the inner eastbound lane: exactly the broken line crossed.
+            assert_eq!(total, 1.0, "at y = {y}");
+            assert_eq!(r.q(Q::OppositeLane), 0.0);
+        }
+        if y > 1.0 {
+            opposite_seen |= r.q(Q::OppositeLane) == 1.0;
+        }
+        if y > 3.0 {
+            break;
+        }
+    }
+    assert_eq!(total, 2.0, "broken line + centre line");
+    assert!(opposite_seen);
+}
+
+#[test]
+fn driving_onto_the_sidewalk_counts_and_terminates_at_the_tolerance() {
+    let w = world(test_maps::straight_road(400.0, 1), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(380.0, -1.75), 0.0, -6f64.to_radians(), vec![]);
+    let mut stage = StageParams::default();
+    stage.tolerances = Tolerances { sidewalk_steps: Some(14), ..Tolerances::NONE };
+    let cfg = EnvConfig { stage, ..Default::default() };
+    let mut r = Run::new(&w, cfg, ep);
+    let mut on = 0;
+    let mut end = None;
+    for _ in 0..2000 {
+        let thr = cruise(&r, 4.0);
+        end = r.step(0.0, thr, 0.0);
+        if r.q(Q::Sidewalk) == 1.0 {
+            on += 1;
+            assert_eq!(r.q(Q::SidewalkSteps), on as f32, "counter rises by one a step");
+        } else {
+            assert_eq!(on, 0, "left the sidewalk before the tolerance");
+        }
+        if end.is_some() {
+            break;
+        }
+    }
+    assert_eq!(end, Some(TerminationReason::Sidewalk));
+    assert_eq!(on, 14);
+    // The solid edge line was crossed on the way.
+    assert!(r.env.summary().unwrap().lane_invasions >= 1);
+}
+
+/// The four-way junction with lights: drive east through it, the light red
+/// for the whole approach.
+fn red_light_run(throttle_to: f64, stop: bool, steps: usize) -> (Run, Vec<f32>) {
+    let o = NetOpts { lights: true, ..Default::default() };
+    let w = world(test_maps::four_way(80.0, &o), vec![]);
+    let map = &w.map;
+    // The light governing the westward-arriving (eastbound) lane at x = -10.
+    let (lane, _) = lane_at(map, Vec2::new(-20.0, -1.75), 0.0);
+    let (light, _) = map.stop_on_lane(lane).expect("eastbound approach has a stop line");
+    let ctrl = &map.controllers()[light.controller as usize];
+    let mut offsets = vec![0.0; map.controllers().len()];
+    // Red starts green + yellow into the group's phase; start 1 s into red.
+    offsets[light.controller as usize] = ctrl.group_offsets_s[light.group as usize] + ctrl.timing.green_s + ctrl.timing.yellow_s + 1.0;
+    let ep = episode(&w, Vec2::new(-40.0, -1.75), Vec2::new(40.0, -1.75), 0.0, 0.0, offsets);
+    let mut r = Run::new(&w, EnvConfig::default(), ep);
+    let mut violations = Vec::new();
+    for _ in 0..steps {
+        let d = r.q(Q::StopLineDistance) as f64;
+        let (thr, brk) = if stop && d > 0.0 && d < 8.0 {
+            (0.0, 1.0)
+        } else {
+            (cruise(&r, throttle_to), 0.0)
+        };
+        if r.step(0.0, thr, brk).is_some() {
+            break;
+        }
+        violations.push(r.q(Q::RedViolation));
+    }
+    (r, violations)
+}
+
+#[test]
+fn crossing_a_stop_line_on_red_is_one_violation() {
+    let (r, v) = red_light_run(6.0, false, 400);
+    assert_eq!(v.iter().filter(|&&x| x == 1.0).count(), 1);
+    let s = &r.env;
+    assert_eq!(s.red_violations, 1);
+    assert_eq!(s.red_encounters, 1);
+}
+
+#[test]
+fn stopping_at_red_is_an_encounter_without_violation_and_not_stuck() {
+    let (r, v) = red_light_run(6.0, true, 200); // 10 s, within the 12 s of red left
+    assert!(v.iter().all(|&x| x == 0.0));
+    assert_eq!(r.env.red_encounters, 1);
+    assert_eq!(r.env.red_violations, 0);
+    assert_eq!(r.q(Q::InStopZone), 1.0);
+    assert_eq!(r.q(Q::StuckSteps), 0.0, "waiting at red is not being stuck");
+    assert_eq!(r.q(Q::LightState), 3.0);
+}
+
+#[test]
+fn goal_is_reached_within_three_metres() {
+    let w = world(test_maps::straight_road(200.0, 1), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(60.0, -1.75), 0.0, 0.0, vec![]);
+    let d0 = ep.route.length_m();
+    let goal = Vec2::new(ep.goal.x, ep.goal.y);
+    let mut r = Run::new(&w, EnvConfig::default(), ep);
+    let mut end = None;
+    let mut prev_remaining = d0;
+    for _ in 0..1000 {
+        let thr = cruise(&r, 5.0);
+        end = r.step(0.0, thr, 0.0);
+        let rem = r.q(Q::RouteRemaining) as f64;
+        assert!((r.q(Q::Progress) as f64 - (prev_remaining - rem)).abs() < 1e-3);
+        prev_remaining = rem;
+        if end.is_some() {
+            break;
+        }
+    }
+    assert_eq!(end, Some(TerminationReason::Goal));
+    let p = r.env.vehicle().state().position;
+    assert!((p - goal).norm() <= 3.0);
+    let s = r.env.summary().unwrap();
+    assert!(s.success && s.route_completion > 0.9 && (s.d0_m - d0).abs() < 1e-9);
+    assert_eq!(s.lane_invasions, 0);
+}
+
+#[test]
+fn collision_with_an_obstacle_on_the_sidewalk() {
+    let pole = Obstacle { shape: ObstacleShape::Circle { center: [60.0, -5.0], radius_m: 0.3 }, height_m: 5.0, class: ObstacleClass::Pole };
+    let curb = Obstacle {
+        shape: ObstacleShape::Box { center: [100.0, -3.6], half_length_m: 90.0, half_width_m: 0.1, yaw_rad: 0.0 },
+        height_m: 0.15,
+        class: ObstacleClass::Curb,
+    };
+    let w = world(test_maps::straight_road(200.0, 1), vec![pole, curb]);
+    // Aim at the pole: from (20, -1.75) to (60, -5) is about -4.6 degrees.
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(180.0, -1.75), 0.0, (-3.25f64).atan2(40.0), vec![]);
+    let mut r = Run::new(&w, EnvConfig::default(), ep);
+    let mut end = None;
+    for _ in 0..1000 {
+        let thr = cruise(&r, 5.0);
+        end = r.step(0.0, thr, 0.0);
+        if end.is_some() {
+            break;
+        }
+    }
+    assert_eq!(end, Some(TerminationReason::Collision), "the curb is too low to collide, the pole is not");
+    assert_eq!(r.q(Q::Collision), 1.0);
+    let x = r.env.vehicle().state().position.x;
+    assert!(x > 50.0 && x < 60.0, "hit at x = {x}");
+}
+
+#[test]
+fn eval_mode_stuck_after_600_steps_and_timeout_truncates() {
+    let w = world(test_maps::straight_road(200.0, 1), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(150.0, -1.75), 0.0, 0.0, vec![]);
+    let cfg = EnvConfig { mode: Mode::Eval, ..Default::default() };
+    let mut r = Run::new(&w, cfg, ep.clone());
+    let mut n = 0;
+    let end = loop {
+        n += 1;
+        if let Some(e) = r.step(0.0, 0.0, 1.0) {
+            break e;
+        }
+    };
+    assert_eq!((end, n), (TerminationReason::Stuck, 600));
+
+    let cfg = EnvConfig { mode: Mode::Eval, max_steps: 50, ..Default::default() };
+    let mut r = Run::new(&w, cfg, ep);
+    let mut n = 0;
+    let end = loop {
+        n += 1;
+        if let Some(e) = r.step(0.0, 0.0, 1.0) {
+            break e;
+        }
+    };
+    assert_eq!((end, n), (TerminationReason::Timeout, 50));
+    assert!(end.is_truncation());
+    assert!(r.env.step(Action::default(), &mut r.obs, &mut r.q).is_err(), "stepping a finished episode is an error");
+}
+
+#[test]
+fn off_route_counts_after_patience_and_at_once_beyond_one_and_a_half_lanes() {
+    let w = world(test_maps::straight_road(400.0, 2), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -5.25), Vec2::new(380.0, -5.25), 0.0, 3f64.to_radians(), vec![]);
+    let mut stage = StageParams::default();
+    stage.off_route.patience_steps = 10;
+    stage.off_route.margin_m = 0.5;
+    let cfg = EnvConfig { stage, ..Default::default() };
+    let mut r = Run::new(&w, cfg, ep);
+    let mut first_excess = None;
+    let mut first_off = None;
+    for k in 0..3000 {
+        let thr = cruise(&r, 5.0);
+        r.step(0.0, thr, 0.0);
+        let dev = r.q(Q::LateralDeviation).abs() as f64;
+        let width = r.q(Q::LaneWidth) as f64;
+        if first_excess.is_none() && dev > 0.5 * width + 0.5 {
+            first_excess = Some(k);
+        }
+        if first_off.is_none() && r.q(Q::OffRoute) == 1.0 {
+            first_off = Some(k);
+        }
+        if dev > 1.5 * width {
+            assert_eq!(r.q(Q::OffRoute), 1.0);
+            break;
+        }
+    }
+    assert_eq!(first_off.unwrap() - first_excess.unwrap(), 10, "patience of 10 steps");
+}
+
+#[test]
+fn observation_layout_is_filled() {
+    let w = world(test_maps::straight_road(200.0, 1), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(150.0, -1.75), 0.0, 0.0, vec![]);
+    let r = Run::new(&w, EnvConfig::default(), ep);
+    let o = &r.obs;
+    assert_eq!(o.len(), 99);
+    // First waypoint ahead on a straight eastbound lane: x > 0, y = 0.
+    assert!(o[off::WAYPOINTS] > 0.0 && o[off::WAYPOINTS + 1].abs() < 1e-6);
+    assert!((o[off::WAYPOINTS + 2] - o[off::WAYPOINTS] - 2.0 / 20.0).abs() < 1e-5, "2 m spacing over 20 m");
+    assert!((o[off::ALIGN] - 1.0).abs() < 1e-6);
+    assert!((o[off::GOAL_DIST] as f64 - 130.0 / 150.0).abs() < 0.01);
+    assert_eq!(&o[off::RED..off::STOP_ZONE + 1], &[0.0, 0.0, 0.0, 1.0, 0.0], "no light on this road");
+    assert!(o[off::LIDAR..].iter().all(|&b| b == 1.0), "no obstacles");
+}

@@ -1,0 +1,127 @@
+//! Which criterion ends an episode, given the consecutive-step counters.
+//!
+//! Goal and collision end an episode in both modes. Training adds the
+//! per-stage tolerances of the paper's termination table; evaluation uses
+//! only its fixed stuck criterion. The step limit truncates in both.
+
+use crate::config::{EnvConfig, Mode, TerminationReason};
+
+/// Consecutive-step counters after the current step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counters {
+    pub sidewalk: u32,
+    pub off_road: u32,
+    pub off_route: u32,
+    pub opposite_lane: u32,
+    pub stuck: u32,
+    /// Steps taken in the episode.
+    pub steps: u32,
+}
+
+/// The reason the episode ends on this step, if any. Order of precedence:
+/// goal, collision, the violation criteria in the table's order, timeout.
+pub fn check(cfg: &EnvConfig, goal: bool, collision: bool, c: &Counters) -> Option<TerminationReason> {
+    use TerminationReason as R;
+    if goal {
+        return Some(R::Goal);
+    }
+    if collision {
+        return Some(R::Collision);
+    }
+    let over = |tol: Option<u32>, n: u32| tol.is_some_and(|t| n >= t);
+    let violation = match cfg.mode {
+        Mode::Eval => (c.stuck >= cfg.eval_stuck_steps).then_some(R::Stuck),
+        Mode::Train => {
+            let t = &cfg.stage.tolerances;
+            [
+                (t.sidewalk_steps, c.sidewalk, R::Sidewalk),
+                (t.off_road_steps, c.off_road, R::OffRoad),
+                (t.off_route_steps, c.off_route, R::OffRoute),
+                (t.opposite_lane_steps, c.opposite_lane, R::OppositeLane),
+                (t.stuck_steps, c.stuck, R::Stuck),
+            ]
+            .into_iter()
+            .find_map(|(tol, n, r)| over(tol, n).then_some(r))
+        }
+    };
+    violation.or_else(|| (c.steps >= cfg.max_steps).then_some(R::Timeout))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{StageParams, Tolerances};
+
+    /// The paper's stages as `configs/coral.toml` gives them.
+    pub(crate) fn paper_stages() -> Vec<StageParams> {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/coral.toml");
+        let text = std::fs::read_to_string(path).expect("configs/coral.toml is readable");
+        let table: toml::Table = toml::from_str(&text).expect("configs/coral.toml parses");
+        table["stage"].clone().try_into().expect("stages match StageParams")
+    }
+
+    #[test]
+    fn config_holds_the_paper_termination_table() {
+        let s = paper_stages();
+        assert_eq!(s.len(), 5);
+        let row = |f: fn(&Tolerances) -> Option<u32>| s.iter().map(|st| f(&st.tolerances)).collect::<Vec<_>>();
+        // Table "Stage-Dependent Termination Tolerances" of the paper.
+        assert_eq!(row(|t| t.sidewalk_steps), [None, Some(45), Some(40), Some(22), Some(14)]);
+        assert_eq!(row(|t| t.off_road_steps), [Some(150), Some(90), Some(55), Some(28), Some(18)]);
+        assert_eq!(row(|t| t.off_route_steps), [None, Some(110), Some(65), Some(35), Some(32)]);
+        assert_eq!(row(|t| t.opposite_lane_steps), [Some(120), Some(80), Some(45), Some(22), Some(14)]);
+        assert_eq!(row(|t| t.stuck_steps), [None, None, Some(260), Some(190), Some(130)]);
+    }
+
+    #[test]
+    fn each_stage_ends_exactly_at_its_tolerance() {
+        type Field = fn(&mut Counters) -> &mut u32;
+        let criteria: [(Field, fn(&Tolerances) -> Option<u32>, TerminationReason); 5] = [
+            (|c| &mut c.sidewalk, |t| t.sidewalk_steps, TerminationReason::Sidewalk),
+            (|c| &mut c.off_road, |t| t.off_road_steps, TerminationReason::OffRoad),
+            (|c| &mut c.off_route, |t| t.off_route_steps, TerminationReason::OffRoute),
+            (|c| &mut c.opposite_lane, |t| t.opposite_lane_steps, TerminationReason::OppositeLane),
+            (|c| &mut c.stuck, |t| t.stuck_steps, TerminationReason::Stuck),
+        ];
+        for (k, stage) in paper_stages().into_iter().enumerate() {
+            let cfg = EnvConfig { stage, ..Default::default() };
+            for (field, tol, reason) in criteria {
+                let mut c = Counters { steps: 10, ..Default::default() };
+                match tol(&cfg.stage.tolerances) {
+                    Some(n) => {
+                        *field(&mut c) = n - 1;
+                        assert_eq!(check(&cfg, false, false, &c), None, "stage {k} {reason:?} at {}", n - 1);
+                        *field(&mut c) = n;
+                        assert_eq!(check(&cfg, false, false, &c), Some(reason), "stage {k} {reason:?} at {n}");
+                    }
+                    None => {
+                        *field(&mut c) = 4999;
+                        assert_eq!(check(&cfg, false, false, &c), None, "stage {k} {reason:?} is inactive");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn precedence_and_timeout() {
+        let cfg = EnvConfig::default();
+        let c = Counters { steps: 5000, ..Default::default() };
+        assert_eq!(check(&cfg, true, true, &c), Some(TerminationReason::Goal));
+        assert_eq!(check(&cfg, false, true, &c), Some(TerminationReason::Collision));
+        assert_eq!(check(&cfg, false, false, &c), Some(TerminationReason::Timeout));
+        let c = Counters { steps: 4999, ..Default::default() };
+        assert_eq!(check(&cfg, false, false, &c), None);
+    }
+
+    #[test]
+    fn evaluation_uses_fixed_criteria() {
+        let mut stage = StageParams::default();
+        stage.tolerances.sidewalk_steps = Some(1);
+        let cfg = EnvConfig { mode: Mode::Eval, stage, ..Default::default() };
+        let mut c = Counters { sidewalk: 100, off_road: 100, stuck: 599, steps: 700, ..Default::default() };
+        assert_eq!(check(&cfg, false, false, &c), None);
+        c.stuck = 600;
+        assert_eq!(check(&cfg, false, false, &c), Some(TerminationReason::Stuck));
+    }
+}
