@@ -237,15 +237,26 @@ impl Polyline {
         Polyline::new(out).unwrap_or_else(|_| self.clone())
     }
 
-    /// Curvature (1/m, left positive) estimated at arc length `s` from the
-    /// headings `half_window` metres before and after.
+    /// Curvature (1/m, left positive) at arc length `s`: the heading change
+    /// between the segments `half_window` metres before and after, over the
+    /// distance between their midpoints (dividing by the window itself would
+    /// oscillate with how many vertices the window happens to cross).
     pub fn curvature_at(&self, s: f64, half_window: f64) -> f64 {
-        let s0 = (s - half_window).max(0.0);
-        let s1 = (s + half_window).min(self.length());
-        if s1 - s0 < 1e-6 {
+        let i0 = self.segment_at((s - half_window).max(0.0));
+        let i1 = self.segment_at((s + half_window).min(self.length()));
+        if i0 == i1 {
             return 0.0;
         }
-        wrap_angle(self.heading_at(s1) - self.heading_at(s0)) / (s1 - s0)
+        let mid = |i: usize| 0.5 * (self.cum[i] + self.cum[i + 1]);
+        let h = |i: usize| {
+            let d = self.points[i + 1] - self.points[i];
+            d.y.atan2(d.x)
+        };
+        let mut turn = 0.0;
+        for i in i0..i1 {
+            turn += wrap_angle(h(i + 1) - h(i));
+        }
+        turn / (mid(i1) - mid(i0))
     }
 
     /// Resamples at a fixed spacing (last point always included).

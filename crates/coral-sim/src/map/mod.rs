@@ -103,7 +103,13 @@ fn check_finite(v: f64, ctx: &str, what: &str) -> Result<()> {
 impl Map {
     /// Validates a spec and builds the map. Errors name the lane (index and
     /// source road / lane id) or element at fault.
-    pub fn build(spec: MapSpec) -> Result<Map> {
+    pub fn build(mut spec: MapSpec) -> Result<Map> {
+        for j in &mut spec.junctions {
+            // Containment tests assume counter-clockwise outlines.
+            if signed_area(&j.outline) < 0.0 {
+                j.outline.reverse();
+            }
+        }
         let n = spec.lanes.len();
         if n == 0 {
             return Err(SimError::map(&spec.name, "map has no lanes"));
@@ -233,6 +239,10 @@ impl Map {
                 }
                 if !(sl.trigger_length_m.is_finite() && sl.trigger_length_m > 0.0) {
                     return Err(SimError::map(lctx, format!("stop line {si} trigger length {} must be positive", sl.trigger_length_m)));
+                }
+                if let Some((other, _)) = lane_stop[sl.lane as usize] {
+                    return Err(SimError::map(lctx, format!(
+                        "stop line {si} on lane {} which light {other} already governs", sl.lane)));
                 }
                 lane_stop[sl.lane as usize] = Some((li as u32, si as u32));
             }
@@ -374,9 +384,8 @@ impl Map {
         best
     }
 
-    /// The driving lane nearest to `p` whose direction is within `max_angle`
-    /// of `heading`, searching lanes that contain `p` first; returns (hit,
-    /// absolute heading difference).
+    /// Among the driving lanes containing `p`, the one whose direction is
+    /// closest to `heading`: (hit, absolute heading difference, rad).
     pub fn driving_lane_at(&self, p: &Vec2, heading: f64, scratch: &mut Vec<LaneHit>) -> Option<(LaneHit, f64)> {
         scratch.clear();
         self.lanes_at(p, scratch);
@@ -403,9 +412,15 @@ impl Map {
         q.push_back(start);
         while let Some(i) = q.pop_front() {
             let lane = &self.lanes[i as usize];
+            let can_change = |n: &Option<LaneId>| {
+                n.filter(|&n| {
+                    let other = &self.lanes[n as usize];
+                    lane.junction.is_none() && other.junction.is_none() && other.kind == LaneType::Driving
+                })
+            };
             let changes = [
-                lane.left.filter(|_| lane.left_mark.allows_change()),
-                lane.right.filter(|_| lane.right_mark.allows_change()),
+                can_change(&lane.left).filter(|_| lane.left_mark.allows_change()),
+                can_change(&lane.right).filter(|_| lane.right_mark.allows_change()),
             ];
             for &n in lane.successors.iter().chain(changes.iter().flatten()) {
                 if !seen[n as usize] {
@@ -433,6 +448,12 @@ fn surface_rank(s: Surface) -> u8 {
         Surface::Sidewalk => 2,
         Surface::Driving => 3,
     }
+}
+
+/// The signed area of a polygon (positive when counter-clockwise).
+fn signed_area(poly: &[Vec2]) -> f64 {
+    let n = poly.len();
+    (0..n).map(|i| cross(&poly[i], &poly[(i + 1) % n])).sum::<f64>() / 2.0
 }
 
 /// Point in convex counter-clockwise polygon (boundary included).
@@ -572,6 +593,19 @@ pub(crate) mod tests {
         assert_eq!(m.lane(1).predecessors, vec![0]);
         let r = m.reachable_from(0);
         assert!(r[0] && r[1] && !r[2]);
+    }
+
+    #[test]
+    fn clockwise_junction_outline_is_normalised() {
+        let mut s = two_way_road(50.0);
+        s.junctions.push(Junction {
+            id: 0,
+            source_id: 7,
+            outline: vec![Vec2::new(60.0, 0.0), Vec2::new(60.0, 10.0), Vec2::new(70.0, 10.0), Vec2::new(70.0, 0.0)],
+        });
+        let m = Map::build(s).unwrap();
+        assert_eq!(m.junction_at(&Vec2::new(65.0, 5.0)), Some(0));
+        assert_eq!(m.surface_at(&Vec2::new(65.0, 5.0)), Surface::Driving);
     }
 
     #[test]
