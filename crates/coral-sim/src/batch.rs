@@ -295,3 +295,136 @@ fn start_next(slot: &mut Slot, i: usize, n: usize, source: &EpisodeSource, obs: 
 pub fn reason_from_code(code: u8) -> Option<TerminationReason> {
     TerminationReason::ALL.into_iter().find(|r| *r as u8 == code)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agents::AutopilotParams;
+    use crate::test_maps::{self, NetOpts};
+
+    fn grid_world() -> Arc<World> {
+        let o = NetOpts { lanes_per_dir: 2, ..Default::default() };
+        Arc::new(World::new(test_maps::grid("grid4", 4, 80.0, &o), vec![]).unwrap())
+    }
+
+    fn cfg() -> EnvConfig {
+        let mut c = EnvConfig::default();
+        c.stage.d_min_m = 20.0;
+        c.stage.d_max_m = 40.0;
+        c
+    }
+
+    /// Runs `steps` autopilot steps and returns every observation, quantity
+    /// and done flag written.
+    fn trace(threads: usize, seed: u64, steps: usize) -> (Vec<f32>, Vec<f32>, Vec<u8>) {
+        let mut b = BatchEnv::new(grid_world(), cfg(), 13, threads, EpisodeSource::Sampled { base_seed: seed }).unwrap();
+        b.reset(None).unwrap();
+        let mut acts = vec![0.0; 3 * b.n_envs()];
+        let (mut o, mut q, mut d) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..steps {
+            b.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+            b.step(&acts).unwrap();
+            o.extend_from_slice(b.obs());
+            q.extend_from_slice(b.quantities());
+            d.extend_from_slice(b.done());
+        }
+        (o, q, d)
+    }
+
+    #[test]
+    fn bit_identical_for_any_thread_count() {
+        let a = trace(1, 5, 400);
+        let b = trace(2, 5, 400);
+        let c = trace(0, 5, 400);
+        assert!(a.2.iter().any(|&d| d != RUNNING), "some episodes ended");
+        assert_eq!(a.0.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), b.0.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        assert_eq!(a.1.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), b.1.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        assert_eq!(a, c);
+        let other = trace(2, 6, 50);
+        assert_ne!(a.0[..other.0.len()], other.0[..]);
+    }
+
+    #[test]
+    fn auto_reset_keeps_terminal_observation_and_summary() {
+        let mut b = BatchEnv::new(grid_world(), cfg(), 4, 1, EpisodeSource::Sampled { base_seed: 1 }).unwrap();
+        b.reset(None).unwrap();
+        let mut acts = vec![0.0; 12];
+        let mut finished = 0;
+        for _ in 0..2000 {
+            b.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+            let before: Vec<u64> = (0..4).map(|i| b.env(i).episode().unwrap().seed).collect();
+            b.step(&acts).unwrap();
+            for i in 0..4 {
+                if b.done()[i] != RUNNING {
+                    finished += 1;
+                    let s = b.summary(i).unwrap();
+                    assert_eq!(s.seed, before[i], "summary of the episode that ended");
+                    assert_eq!(reason_from_code(b.reasons()[i]), Some(s.reason));
+                    let d = b.obs_dim();
+                    let term = &b.terminal_obs()[i * d..(i + 1) * d];
+                    let new = &b.obs()[i * d..(i + 1) * d];
+                    assert_ne!(term, new, "a new episode started");
+                    assert_ne!(b.env(i).episode().unwrap().seed, before[i]);
+                } else {
+                    assert!(b.summary(i).is_none());
+                }
+            }
+        }
+        assert!(finished >= 8, "{finished} episodes");
+    }
+
+    #[test]
+    fn rejected_actions_leave_the_batch_unchanged() {
+        let mut b = BatchEnv::new(grid_world(), cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 1 }).unwrap();
+        b.reset(None).unwrap();
+        let obs = b.obs().to_vec();
+        let mut acts = vec![0.0, 0.5, 0.0, 0.0, 0.5, 0.0, 0.0, f32::NAN, 0.0];
+        let e = b.step(&acts).unwrap_err().to_string();
+        assert!(e.contains("env 2") && e.contains("throttle"), "{e}");
+        assert_eq!(b.obs(), &obs[..]);
+        assert!(b.step(&acts[..6]).unwrap_err().to_string().contains("expected 9"));
+        acts[7] = 0.5;
+        b.step(&acts).unwrap();
+    }
+
+    #[test]
+    fn episode_list_is_played_in_order_then_envs_go_idle() {
+        let w = grid_world();
+        let s = crate::episode::EpisodeSampler::new(&w.map, Default::default()).unwrap();
+        let eps: Vec<EpisodeSpec> = (0..5).map(|k| s.sample(k, 10.0, 20.0).unwrap()).collect();
+        let mut c = cfg();
+        c.mode = crate::config::Mode::Eval;
+        let mut b = BatchEnv::new(w, c, 2, 1, EpisodeSource::List(Arc::new(eps.clone()))).unwrap();
+        b.reset(None).unwrap();
+        let mut acts = vec![0.0; 6];
+        let mut seen = Vec::new();
+        for _ in 0..5000 {
+            if !b.active(0) && !b.active(1) {
+                break;
+            }
+            b.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+            b.step(&acts).unwrap();
+            for i in 0..2 {
+                if let Some(s) = b.summary(i) {
+                    seen.push((i, s.seed));
+                }
+            }
+        }
+        let mut seeds: Vec<u64> = seen.iter().map(|x| x.1).collect();
+        seeds.sort();
+        assert_eq!(seeds, vec![0, 1, 2, 3, 4]);
+        // Env 0 plays list entries 0, 2, 4; env 1 plays 1, 3.
+        assert!(seen.iter().all(|&(i, seed)| seed as usize % 2 == i));
+    }
+
+    #[test]
+    fn bad_construction_is_rejected() {
+        assert!(BatchEnv::new(grid_world(), cfg(), 0, 1, EpisodeSource::Sampled { base_seed: 0 }).is_err());
+        assert!(BatchEnv::new(grid_world(), cfg(), 1, 1, EpisodeSource::List(Arc::new(vec![]))).is_err());
+        let mut b = BatchEnv::new(grid_world(), cfg(), 1, 1, EpisodeSource::Sampled { base_seed: 0 }).unwrap();
+        let mut st = cfg().stage;
+        st.d_min_m = 5000.0;
+        st.d_max_m = 6000.0;
+        assert!(b.set_stage(st).is_err(), "an impossible range fails at once");
+    }
+}
