@@ -13,5 +13,7 @@
 pub mod error;
 pub mod geom;
 pub mod map;
+pub mod scene;
+pub mod town;
 
 pub use error::{Result, SimError};
