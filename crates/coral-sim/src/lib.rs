@@ -24,6 +24,7 @@ pub mod quantities;
 pub mod route;
 pub mod scene;
 pub mod termination;
+pub mod town;
 pub mod vehicle;
 pub mod world;
 
