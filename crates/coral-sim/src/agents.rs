@@ -31,6 +31,10 @@ pub struct AutopilotParams {
     pub lateral_accel_mps2: f64,
     /// Comfortable deceleration used to plan stops, m/s^2.
     pub comfort_decel_mps2: f64,
+    /// Firmest deceleration the yellow-light decision counts on, m/s^2. It
+    /// must exceed the comfortable one: a car already slowing on the
+    /// comfortable profile then never flips from "stop" to "go".
+    pub yellow_decel_mps2: f64,
     /// Stop this far before a stop line, m.
     pub stop_margin_m: f64,
     /// Pure-pursuit lookahead: base + gain * speed, clamped to [min, max], m.
@@ -40,7 +44,7 @@ pub struct AutopilotParams {
     pub lookahead_max_m: f64,
     /// How far ahead curvature limits the target speed, m.
     pub preview_m: f64,
-    /// Proportional gain from speed error to throttle / brake, 1/(m/s).
+    /// Proportional gain from speed error to desired acceleration, 1/s.
     pub speed_gain: f64,
 }
 
@@ -50,13 +54,14 @@ impl Default for AutopilotParams {
             cruise_mps: 8.0,
             lateral_accel_mps2: 2.0,
             comfort_decel_mps2: 3.0,
+            yellow_decel_mps2: 6.0,
             stop_margin_m: 1.5,
             lookahead_base_m: 3.0,
             lookahead_gain_s: 0.5,
             lookahead_min_m: 3.0,
             lookahead_max_m: 10.0,
             preview_m: 25.0,
-            speed_gain: 0.5,
+            speed_gain: 1.0,
         }
     }
 }
@@ -103,25 +108,39 @@ pub fn autopilot_action(view: &AutopilotView<'_>, params: &AutopilotParams) -> A
     };
     // Stop at the goal.
     v_target = v_target.min(stop_before(len - view.s_m + params.stop_margin_m).max(1.0));
+    let mut stop_room = None;
     if let Some((state, d)) = view.light {
         let must_stop = match state {
             LightState::Red => true,
             // Stop on yellow only where a comfortable stop is still possible.
-            LightState::Yellow => v * v / (2.0 * params.comfort_decel_mps2) < d - params.stop_margin_m,
+            LightState::Yellow => v * v / (2.0 * params.yellow_decel_mps2) < d - params.stop_margin_m,
             LightState::Green => false,
         };
         if must_stop && d > -0.5 {
             v_target = v_target.min(stop_before(d));
+            stop_room = Some(d - params.stop_margin_m);
         }
     }
 
-    let err = v_target - v;
-    let (throttle, brake) = if v_target < 0.05 && v < 0.5 {
-        (0.0, 1.0)
-    } else if err >= 0.0 {
-        ((params.speed_gain * err + 0.25 * (v_target / params.cruise_mps)).clamp(0.0, 1.0), 0.0)
+    // Desired acceleration: track the target speed, and where a stop is
+    // planned brake at least as hard as the stop needs (a P-term alone lags
+    // behind the profile and would then give up on a yellow light).
+    let mut a_des = params.speed_gain * (v_target - v);
+    if let Some(room) = stop_room {
+        if room > 0.05 {
+            a_des = a_des.min(-v * v / (2.0 * room));
+        } else {
+            a_des = -vp.max_brake_decel_mps2;
+        }
+    }
+    // Invert the vehicle model: drive force against resistances, or brake.
+    let resist = vp.rolling_resistance * crate::vehicle::GRAVITY_MPS2 + vp.drag_area * v * v / vp.mass_kg;
+    let (throttle, brake) = if a_des >= 0.0 {
+        let f_max = vp.max_drive_force_n.min(vp.max_power_w / v.max(crate::vehicle::POWER_REF_SPEED_MPS));
+        (((a_des + resist) * vp.mass_kg / f_max).clamp(0.0, 1.0), 0.0)
     } else {
-        (0.0, (-params.speed_gain * err * 0.6).clamp(0.0, 1.0))
+        (0.0, ((-a_des - resist) / vp.max_brake_decel_mps2).clamp(0.0, 1.0))
     };
+    let brake = if v_target < 0.05 && v < 0.5 { 1.0 } else { brake };
     Action { steer: steer as f32, throttle: throttle as f32, brake: brake as f32 }
 }

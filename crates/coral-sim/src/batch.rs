@@ -354,17 +354,17 @@ mod tests {
             b.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
             let before: Vec<u64> = (0..4).map(|i| b.env(i).episode().unwrap().seed).collect();
             b.step(&acts).unwrap();
-            for i in 0..4 {
+            for (i, &seed_before) in before.iter().enumerate() {
                 if b.done()[i] != RUNNING {
                     finished += 1;
                     let s = b.summary(i).unwrap();
-                    assert_eq!(s.seed, before[i], "summary of the episode that ended");
+                    assert_eq!(s.seed, seed_before, "summary of the episode that ended");
                     assert_eq!(reason_from_code(b.reasons()[i]), Some(s.reason));
                     let d = b.obs_dim();
                     let term = &b.terminal_obs()[i * d..(i + 1) * d];
                     let new = &b.obs()[i * d..(i + 1) * d];
                     assert_ne!(term, new, "a new episode started");
-                    assert_ne!(b.env(i).episode().unwrap().seed, before[i]);
+                    assert_ne!(b.env(i).episode().unwrap().seed, seed_before);
                 } else {
                     assert!(b.summary(i).is_none());
                 }

@@ -76,7 +76,8 @@ mod tests {
     #[test]
     fn each_stage_ends_exactly_at_its_tolerance() {
         type Field = fn(&mut Counters) -> &mut u32;
-        let criteria: [(Field, fn(&Tolerances) -> Option<u32>, TerminationReason); 5] = [
+        type Tol = fn(&Tolerances) -> Option<u32>;
+        let criteria: [(Field, Tol, TerminationReason); 5] = [
             (|c| &mut c.sidewalk, |t| t.sidewalk_steps, TerminationReason::Sidewalk),
             (|c| &mut c.off_road, |t| t.off_road_steps, TerminationReason::OffRoad),
             (|c| &mut c.off_route, |t| t.off_route_steps, TerminationReason::OffRoute),

@@ -31,6 +31,12 @@ impl World {
         let scene = Scene::new(obstacles)?;
         Ok(World { map, scene })
     }
+
+    /// A built-in procedural town (`preset` from [`crate::town::PRESETS`]).
+    pub fn town(preset: &str, seed: u64) -> Result<World> {
+        let t = crate::town::generate(preset, seed)?;
+        World::new(t.map, t.obstacles)
+    }
 }
 
 /// Points covering a shape's boundary and interior (for overlap checks).

@@ -103,8 +103,7 @@ fn crossing_a_broken_line_is_one_invasion_and_the_centre_line_another() {
 fn driving_onto_the_sidewalk_counts_and_terminates_at_the_tolerance() {
     let w = world(test_maps::straight_road(400.0, 1), vec![]);
     let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(380.0, -1.75), 0.0, -6f64.to_radians(), vec![]);
-    let mut stage = StageParams::default();
-    stage.tolerances = Tolerances { sidewalk_steps: Some(14), ..Tolerances::NONE };
+    let stage = StageParams { tolerances: Tolerances { sidewalk_steps: Some(14), ..Tolerances::NONE }, ..Default::default() };
     let cfg = EnvConfig { stage, ..Default::default() };
     let mut r = Run::new(&w, cfg, ep);
     let mut on = 0;

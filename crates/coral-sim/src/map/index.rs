@@ -77,10 +77,12 @@ impl Grid {
         if !(fx >= 0.0 && fy >= 0.0) {
             return &[];
         }
+        // A point exactly on the far edge belongs to the last cell.
         let (cx, cy) = (fx as usize, fy as usize);
-        if cx >= self.nx || cy >= self.ny {
+        if fx > self.nx as f64 || fy > self.ny as f64 {
             return &[];
         }
+        let (cx, cy) = (cx.min(self.nx - 1), cy.min(self.ny - 1));
         let c = cy * self.nx + cx;
         &self.items[self.starts[c] as usize..self.starts[c + 1] as usize]
     }

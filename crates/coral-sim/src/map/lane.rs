@@ -144,10 +144,16 @@ impl Lane {
             }
             return None;
         }
-        // Outer wedge at the segment's start vertex (interior vertices only).
+        // Outer wedge at the segment's start vertex (interior vertices only):
+        // points before this segment that are also past the end of the
+        // previous one. Requiring both keeps the disc from reaching behind a
+        // lane whose first segment is shorter than half its width.
         if u < 0.0 && i > 0 {
             let r = 0.5 * self.widths[i];
-            if ap.norm_squared() <= r * r {
+            let prev = pts[i - 1];
+            let len_prev = cum[i] - cum[i - 1];
+            let beyond_prev = (p - prev).dot(&((a - prev) / len_prev)) > len_prev;
+            if beyond_prev && ap.norm_squared() <= r * r {
                 return Some((cum[i], t.signum() * ap.norm()));
             }
         }
@@ -205,6 +211,15 @@ mod tests {
         // Outer corner region, beyond both segments' extents.
         assert!(l.contains(&Vec2::new(11.0, -1.0)).is_some());
         assert!(l.contains(&Vec2::new(12.0, -2.0)).is_none());
+    }
+
+    #[test]
+    fn short_first_segment_does_not_reach_behind_the_start() {
+        let mut l = straight_lane(10.0, 3.5);
+        l.centerline = Polyline::new(vec![Vec2::new(0.0, 0.0), Vec2::new(0.5, 0.0), Vec2::new(10.0, 0.0)]).unwrap();
+        l.widths = vec![3.5, 3.5, 3.5];
+        assert!(l.contains(&Vec2::new(-1.0, 0.0)).is_none());
+        assert!(l.contains(&Vec2::new(0.2, 1.0)).is_some());
     }
 
     #[test]

@@ -1,0 +1,48 @@
+//! The reference autopilot as a check of the simulator: on every built-in
+//! town it must reach the goal in at least 98 % of 200 Stage-4 (100-150 m)
+//! evaluation episodes without running a red light. A failure is treated as
+//! a simulator bug until shown otherwise, so each one is printed.
+
+use std::sync::Arc;
+
+use coral_sim::agents::AutopilotParams;
+use coral_sim::batch::{BatchEnv, EpisodeSource};
+use coral_sim::config::{EnvConfig, Mode};
+use coral_sim::env::EpisodeSummary;
+use coral_sim::world::World;
+
+fn drive(preset: &str, episodes: usize) -> Vec<EpisodeSummary> {
+    let w = Arc::new(World::town(preset, 0).unwrap());
+    let mut c = EnvConfig { mode: Mode::Eval, ..Default::default() };
+    c.stage.d_min_m = 100.0;
+    c.stage.d_max_m = 150.0;
+    let n = 16;
+    let mut b = BatchEnv::new(w, c, n, 0, EpisodeSource::Sampled { base_seed: 0 }).unwrap();
+    b.reset(None).unwrap();
+    let mut acts = vec![0.0; 3 * n];
+    let mut out = Vec::new();
+    while out.len() < episodes {
+        b.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+        b.step(&acts).unwrap();
+        out.extend((0..n).filter_map(|i| b.summary(i).cloned()));
+    }
+    out.truncate(episodes);
+    out
+}
+
+#[test]
+fn autopilot_reaches_the_goal_on_every_builtin_town() {
+    for preset in coral_sim::town::PRESETS {
+        let eps = drive(preset, 200);
+        let ok = eps.iter().filter(|e| e.success).count();
+        let encounters: u32 = eps.iter().map(|e| e.red_encounters).sum();
+        let violations: u32 = eps.iter().map(|e| e.red_violations).sum();
+        for e in eps.iter().filter(|e| !e.success || e.red_violations > 0) {
+            eprintln!("{preset}: {e:?}");
+        }
+        eprintln!("{preset}: {ok}/200 goals, red lights {encounters}/{violations} (E/V)");
+        assert!(ok >= 196, "{preset}: {ok}/200 goals");
+        assert_eq!(violations, 0, "{preset}: red-light violations");
+        assert!(encounters > 0, "{preset}: the autopilot met no red light at all");
+    }
+}
