@@ -66,7 +66,7 @@ impl PyWorld {
     fn sample_episodes(&self, py: Python<'_>, n: usize, d_min_m: f64, d_max_m: f64, seed: u64) -> PyResult<Vec<String>> {
         let world = self.inner.clone();
         py.detach(move || {
-            let s = EpisodeSampler::new(&world.map, Default::default())?;
+            let s = EpisodeSampler::with_planner(&world.map, world.planner(), Default::default())?;
             (0..n as u64)
                 .map(|k| s.sample(coral_sim::batch::mix(seed, k), d_min_m, d_max_m).map(|e| e.to_json()))
                 .collect::<Result<Vec<_>, _>>()

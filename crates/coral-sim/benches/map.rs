@@ -1,8 +1,5 @@
-//! Map point queries and route planning on the largest map at hand.
-//!
-//! `bench_map()` is the one place the map comes from (a hand-built 8 x 8
-//! grid town for now; switch it to the largest town preset once the
-//! generator lands).
+//! Map point queries and route planning on the largest built-in town
+//! (the `grid` preset: the most lanes, junctions and lights).
 //!
 //! Run: `cargo bench -p coral-sim --bench map`
 
@@ -12,22 +9,15 @@ use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughpu
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-// `test_maps.rs` names `crate::geom` and `crate::map`; these imports make
-// those paths resolve to coral_sim's modules here.
 use coral_sim::episode::{EpisodeSampler, SamplerConfig};
+use coral_sim::geom::Vec2;
 use coral_sim::map::{LaneId, Map};
 use coral_sim::route::RoutePlanner;
-use coral_sim::{geom, map};
-use geom::Vec2;
-
-#[path = "../src/test_maps.rs"]
-#[allow(dead_code)]
-mod test_maps;
 
 /// The map every benchmark runs on.
 fn bench_map() -> Map {
-    let opts = test_maps::NetOpts { lanes_per_dir: 2, ..Default::default() };
-    Map::build(test_maps::grid("bench_grid8", 8, 80.0, &opts)).expect("bench map builds")
+    let t = coral_sim::town::generate("grid", 0).expect("grid town generates");
+    Map::build(t.map).expect("bench map builds")
 }
 
 /// Uniform points over the map's bounding box.

@@ -37,6 +37,17 @@ pub const TRUNCATED: u8 = 2;
 /// Envs per rayon task: below this, splitting costs more than it saves.
 const MIN_ENVS_PER_TASK: usize = 4;
 
+/// One env's share of every buffer in a step, with its index.
+type StepRow<'a> = (usize, (((((( &'a mut Slot, &'a mut [f32]), &'a mut [f32]), &'a mut [f32]), &'a mut u8), &'a mut u8), &'a Action));
+
+/// Runs `f` in `pool`, or in rayon's global pool when there is none.
+fn in_pool<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Send) -> R {
+    match pool {
+        Some(p) => p.install(f),
+        None => f(),
+    }
+}
+
 /// SplitMix64 finaliser: decorrelates consecutive seeds.
 pub fn mix(a: u64, b: u64) -> u64 {
     let mut z = a.wrapping_add(b.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -55,7 +66,11 @@ struct Slot {
 
 pub struct BatchEnv {
     slots: Vec<Slot>,
+    /// A dedicated pool for `threads >= 2`; `None` with `serial == false`
+    /// uses rayon's global pool.
     pool: Option<rayon::ThreadPool>,
+    /// `threads == 1`: step in the calling thread, no pool hand-off.
+    serial: bool,
     source: EpisodeSource,
     obs_dim: usize,
     obs: Vec<f32>,
@@ -78,7 +93,7 @@ impl BatchEnv {
             }
         }
         let pool = match threads {
-            0 => None,
+            0 | 1 => None,
             t => Some(
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(t)
@@ -94,6 +109,7 @@ impl BatchEnv {
         Ok(BatchEnv {
             slots,
             pool,
+            serial: threads == 1,
             source,
             obs_dim,
             obs: vec![0.0; n_envs * obs_dim],
@@ -186,21 +202,20 @@ impl BatchEnv {
         self.done.fill(RUNNING);
         self.reason.fill(0);
         self.quantities.fill(0.0);
-        let run = |slots: &mut [Slot], obs: &mut [f32]| -> Result<()> {
-            slots
-                .par_iter_mut()
-                .zip(obs.par_chunks_mut(dim))
-                .enumerate()
-                .with_min_len(MIN_ENVS_PER_TASK)
-                .try_for_each(|(i, (slot, o))| {
-                    slot.started = 0;
-                    slot.summary = None;
-                    start_next(slot, i, n, &source, o)
-                })
+        let pool = self.pool.as_ref();
+        let serial = self.serial;
+        let work = |(i, (slot, o)): (usize, (&mut Slot, &mut [f32]))| {
+            slot.started = 0;
+            slot.summary = None;
+            start_next(slot, i, n, &source, o)
         };
-        match &self.pool {
-            Some(p) => p.install(|| run(&mut self.slots, &mut self.obs)),
-            None => run(&mut self.slots, &mut self.obs),
+        let (slots, obs) = (&mut self.slots, &mut self.obs);
+        if serial {
+            slots.iter_mut().zip(obs.chunks_mut(dim)).enumerate().try_for_each(work)
+        } else {
+            in_pool(pool, || {
+                slots.par_iter_mut().zip(obs.par_chunks_mut(dim)).enumerate().with_min_len(MIN_ENVS_PER_TASK).try_for_each(work)
+            })
         }
     }
 
@@ -217,38 +232,49 @@ impl BatchEnv {
             let act = Action { steer: a[0], throttle: a[1], brake: a[2] };
             self.actions[i] = act.clamped().map_err(|e| SimError::input(format!("env {i}: {e}")))?;
         }
-        let source = self.source.clone();
+        let source = &self.source;
         let dim = self.obs_dim;
-        let run = |slots: &mut [Slot], obs: &mut [f32], term: &mut [f32], q: &mut [f32], done: &mut [u8], reason: &mut [u8], acts: &[Action]| -> Result<()> {
-            slots
-                .par_iter_mut()
-                .zip(obs.par_chunks_mut(dim))
-                .zip(term.par_chunks_mut(dim))
-                .zip(q.par_chunks_mut(N_QUANTITIES))
-                .zip(done.par_iter_mut())
-                .zip(reason.par_iter_mut())
-                .zip(acts.par_iter())
-                .enumerate()
-                .with_min_len(MIN_ENVS_PER_TASK)
-                .try_for_each(|(i, ((((((slot, o), t), q), d), r), a))| {
-                    *d = RUNNING;
-                    *r = 0;
-                    if !slot.active {
-                        return Ok(());
-                    }
-                    if let Some(why) = slot.env.step(*a, o, q)? {
-                        *d = if why.is_truncation() { TRUNCATED } else { TERMINATED };
-                        *r = why as u8;
-                        slot.summary = slot.env.summary();
-                        t.copy_from_slice(o);
-                        start_next(slot, i, n, &source, o)?;
-                    }
-                    Ok(())
-                })
+        let work = |(i, ((((((slot, o), t), q), d), r), a)): StepRow<'_>| -> Result<()> {
+            *d = RUNNING;
+            *r = 0;
+            if !slot.active {
+                return Ok(());
+            }
+            if let Some(why) = slot.env.step(*a, o, q)? {
+                *d = if why.is_truncation() { TRUNCATED } else { TERMINATED };
+                *r = why as u8;
+                slot.summary = slot.env.summary();
+                t.copy_from_slice(o);
+                start_next(slot, i, n, source, o)?;
+            }
+            Ok(())
         };
-        match &self.pool {
-            Some(p) => p.install(|| run(&mut self.slots, &mut self.obs, &mut self.terminal_obs, &mut self.quantities, &mut self.done, &mut self.reason, &self.actions)),
-            None => run(&mut self.slots, &mut self.obs, &mut self.terminal_obs, &mut self.quantities, &mut self.done, &mut self.reason, &self.actions),
+        let Self { slots, pool, serial, obs, terminal_obs, quantities, done, reason, actions, .. } = self;
+        if *serial {
+            slots
+                .iter_mut()
+                .zip(obs.chunks_mut(dim))
+                .zip(terminal_obs.chunks_mut(dim))
+                .zip(quantities.chunks_mut(N_QUANTITIES))
+                .zip(done.iter_mut())
+                .zip(reason.iter_mut())
+                .zip(actions.iter())
+                .enumerate()
+                .try_for_each(work)
+        } else {
+            in_pool(pool.as_ref(), || {
+                slots
+                    .par_iter_mut()
+                    .zip(obs.par_chunks_mut(dim))
+                    .zip(terminal_obs.par_chunks_mut(dim))
+                    .zip(quantities.par_chunks_mut(N_QUANTITIES))
+                    .zip(done.par_iter_mut())
+                    .zip(reason.par_iter_mut())
+                    .zip(actions.par_iter())
+                    .enumerate()
+                    .with_min_len(MIN_ENVS_PER_TASK)
+                    .try_for_each(work)
+            })
         }
     }
 

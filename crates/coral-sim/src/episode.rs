@@ -266,6 +266,12 @@ impl<'m> EpisodeSampler<'m> {
     /// junction connectors when `avoid_junction_start`) longer than twice
     /// the start margin.
     pub fn new(map: &'m Map, config: SamplerConfig) -> Result<Self> {
+        Self::with_planner(map, RoutePlanner::new(map), config)
+    }
+
+    /// As [`EpisodeSampler::new`] with a planner built beforehand (the
+    /// planner's tables are the costly part; share them across episodes).
+    pub fn with_planner(map: &'m Map, planner: RoutePlanner<'m>, config: SamplerConfig) -> Result<Self> {
         config.validate()?;
         let n_driving = map.driving_lanes().count();
         if n_driving == 0 {
@@ -293,7 +299,7 @@ impl<'m> EpisodeSampler<'m> {
                 map.name, config.avoid_junction_start
             )));
         }
-        Ok(EpisodeSampler { map, planner: RoutePlanner::new(map), config, starts, cum_weight })
+        Ok(EpisodeSampler { map, planner, config, starts, cum_weight })
     }
 
     pub fn planner(&self) -> &RoutePlanner<'m> {

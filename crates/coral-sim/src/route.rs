@@ -29,6 +29,8 @@
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
+use std::borrow::Cow;
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SimError};
@@ -137,6 +139,12 @@ pub struct Route {
     pub waypoints: Vec<Waypoint>,
     pub spacing_m: f64,
     polyline: Polyline,
+    /// Heading of each polyline segment, rad.
+    seg_heading: Vec<f64>,
+    /// Prefix sums of the wrapped heading change between consecutive
+    /// segments: `turn_prefix[i]` is the turn from segment 0 to segment i.
+    /// Both make the per-step curvature and heading lookups trig-free.
+    turn_prefix: Vec<f64>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -215,7 +223,7 @@ impl Route {
                 )));
             }
         }
-        Ok(Route { waypoints, spacing_m, polyline })
+        Ok(Route::from_parts(waypoints, spacing_m, polyline))
     }
 
     /// Length of the route (arc length of its polyline), metres.
@@ -258,13 +266,32 @@ impl Route {
             return 0.0;
         }
         let cum = pl.cum_lengths();
-        let heading = |i: usize| {
-            let d = pl.segment_dir(i);
-            d.y.atan2(d.x)
-        };
-        let turn: f64 = (i0..i1).map(|i| wrap_angle(heading(i + 1) - heading(i))).sum();
         let mid = |i: usize| 0.5 * (cum[i] + cum[i + 1]);
-        turn / (mid(i1) - mid(i0))
+        (self.turn_prefix[i1] - self.turn_prefix[i0]) / (mid(i1) - mid(i0))
+    }
+
+    /// Route direction at distance `s`, rad.
+    pub fn heading_at(&self, s: f64) -> f64 {
+        self.seg_heading[self.polyline.segment_at(s)]
+    }
+
+    /// Builds the derived lookup tables of a checked route.
+    fn from_parts(waypoints: Vec<Waypoint>, spacing_m: f64, polyline: Polyline) -> Route {
+        let n = polyline.points().len() - 1;
+        let seg_heading: Vec<f64> = (0..n)
+            .map(|i| {
+                let d = polyline.segment_dir(i);
+                d.y.atan2(d.x)
+            })
+            .collect();
+        let mut turn_prefix = Vec::with_capacity(n);
+        let mut acc = 0.0;
+        turn_prefix.push(0.0);
+        for w in seg_heading.windows(2) {
+            acc += wrap_angle(w[1] - w[0]);
+            turn_prefix.push(acc);
+        }
+        Route { waypoints, spacing_m, polyline, seg_heading, turn_prefix }
     }
 
     /// Index of the first waypoint with `distance_m > s`
@@ -416,16 +443,33 @@ fn turn_option(turn_rad: f64) -> RoadOption {
     }
 }
 
-/// Plans routes on one map (A* over the lane graph).
+/// What a planner precomputes for one map. Build it once per map
+/// ([`PlannerTables::new`]) and share it: planning a route is far cheaper
+/// than building these.
 #[derive(Debug, Clone)]
-pub struct RoutePlanner<'m> {
-    map: &'m Map,
+pub struct PlannerTables {
     lengths: Vec<f64>,
     /// Option of the waypoints that follow each lane.
     options: Vec<RoadOption>,
     /// Driving successors with the gap to their start.
     succ: Vec<Vec<(LaneId, f64)>>,
     changes: Vec<Vec<ChangeEdge>>,
+}
+
+impl PlannerTables {
+    pub fn new(map: &Map) -> PlannerTables {
+        match RoutePlanner::new(map).tables {
+            Cow::Owned(t) => t,
+            Cow::Borrowed(t) => t.clone(),
+        }
+    }
+}
+
+/// Plans routes on one map (A* over the lane graph).
+#[derive(Debug, Clone)]
+pub struct RoutePlanner<'m> {
+    map: &'m Map,
+    tables: Cow<'m, PlannerTables>,
 }
 
 impl<'m> RoutePlanner<'m> {
@@ -471,14 +515,21 @@ impl<'m> RoutePlanner<'m> {
             succ.push(out);
             changes.push(ch);
         }
-        let mut planner = RoutePlanner { map, lengths, options, succ, changes };
-        for i in 0..planner.changes.len() {
-            for k in 0..planner.changes[i].len() {
-                let e = planner.changes[i][k];
-                planner.changes[i][k].earliest = planner.compute_change(i as LaneId, e.s_min, &e);
+        let mut planner = RoutePlanner { map, tables: Cow::Owned(PlannerTables { lengths, options, succ, changes }) };
+        let n = planner.tables.changes.len();
+        for i in 0..n {
+            for k in 0..planner.tables.changes[i].len() {
+                let e = planner.tables.changes[i][k];
+                let earliest = planner.compute_change(i as LaneId, e.s_min, &e);
+                planner.tables.to_mut().changes[i][k].earliest = earliest;
             }
         }
         planner
+    }
+
+    /// A planner over `map` using tables built for it beforehand.
+    pub fn with_tables(map: &'m Map, tables: &'m PlannerTables) -> Self {
+        RoutePlanner { map, tables: Cow::Borrowed(tables) }
     }
 
     pub fn map(&self) -> &'m Map {
@@ -486,18 +537,18 @@ impl<'m> RoutePlanner<'m> {
     }
 
     pub(crate) fn lane_length(&self, lane: LaneId) -> f64 {
-        self.lengths[lane as usize]
+        self.tables.lengths[lane as usize]
     }
 
     /// Driving successors of `lane` with the gap to each one's start.
     pub(crate) fn successors(&self, lane: LaneId) -> &[(LaneId, f64)] {
-        &self.succ[lane as usize]
+        &self.tables.succ[lane as usize]
     }
 
     /// The lane changes open to a vehicle at `s` on `lane`, each starting as
     /// early as possible.
     pub(crate) fn lane_changes(&self, lane: LaneId, s: f64) -> impl Iterator<Item = LaneChange> + '_ {
-        self.changes[lane as usize].iter().filter_map(move |e| self.change_at(lane, s, e))
+        self.tables.changes[lane as usize].iter().filter_map(move |e| self.change_at(lane, s, e))
     }
 
     fn change_at(&self, lane: LaneId, s: f64, e: &ChangeEdge) -> Option<LaneChange> {
@@ -514,7 +565,7 @@ impl<'m> RoutePlanner<'m> {
         }
         let src: &Lane = self.map.lane(lane);
         let dst: &Lane = self.map.lane(e.to);
-        let s1 = (s0 + LANE_CHANGE_LENGTH_M).min(self.lengths[lane as usize]);
+        let s1 = (s0 + LANE_CHANGE_LENGTH_M).min(self.tables.lengths[lane as usize]);
         let p0 = src.centerline.point_at(s0);
         let p1 = src.centerline.point_at(s1);
         let q0 = dst.frame(&p0);
@@ -552,7 +603,7 @@ impl<'m> RoutePlanner<'m> {
                 format!("lane {lane} is a {} lane, not a driving lane", l.kind.name()),
             ));
         }
-        let len = self.lengths[lane as usize];
+        let len = self.tables.lengths[lane as usize];
         if !(s.is_finite() && s >= -S_EPS && s <= len + S_EPS) {
             return Err(SimError::config(
                 format!("{which}_s"),
@@ -604,7 +655,7 @@ impl<'m> RoutePlanner<'m> {
                 0.0
             }
         };
-        let n = self.lengths.len();
+        let n = self.tables.lengths.len();
         let mut nodes = vec![Node { lane: sl, s: ss, g: 0.0, parent: usize::MAX, via: Via::Start }];
         let mut heap = BinaryHeap::new();
         heap.push(Item { f: h(sl, ss), idx: 0 });
@@ -641,8 +692,8 @@ impl<'m> RoutePlanner<'m> {
                     heap.push(Item { f: g, idx: nodes.len() - 1 });
                 }
             }
-            let rest = (self.lengths[li] - node.s).max(0.0);
-            for &(next, gap) in &self.succ[li] {
+            let rest = (self.tables.lengths[li] - node.s).max(0.0);
+            for &(next, gap) in &self.tables.succ[li] {
                 let g = node.g + rest + gap;
                 if dominated(&closed[next as usize], 0.0, g) {
                     continue;
@@ -650,7 +701,7 @@ impl<'m> RoutePlanner<'m> {
                 nodes.push(Node { lane: next, s: 0.0, g, parent: idx, via: Via::Succ });
                 heap.push(Item { f: g + h(next, 0.0), idx: nodes.len() - 1 });
             }
-            for e in &self.changes[li] {
+            for e in &self.tables.changes[li] {
                 let Some(lc) = self.change_at(node.lane, node.s, e) else { continue };
                 let g = node.g + (lc.s_from0 - node.s) + lc.arc_m + LANE_CHANGE_PENALTY_M;
                 if dominated(&closed[e.to as usize], lc.s_to1, g) {
@@ -683,7 +734,7 @@ impl<'m> RoutePlanner<'m> {
         for w in chain.windows(2) {
             let (a, b) = (nodes[w[0]], nodes[w[1]]);
             match b.via {
-                Via::Succ => lane_piece(&mut out, a.lane, a.s, self.lengths[a.lane as usize]),
+                Via::Succ => lane_piece(&mut out, a.lane, a.s, self.tables.lengths[a.lane as usize]),
                 Via::Goal => lane_piece(&mut out, a.lane, a.s, b.s),
                 Via::Change(lc) => {
                     lane_piece(&mut out, a.lane, a.s, lc.s_from0);
@@ -755,7 +806,7 @@ impl<'m> RoutePlanner<'m> {
             let i = piece_u.partition_point(|&x| x <= u).saturating_sub(1);
             let (lane, s_lane, option) = match pieces[i] {
                 Piece::Lane { lane, s0, s1 } => {
-                    (lane, (s0 + (u - piece_u[i])).clamp(s0, s1), self.options[lane as usize])
+                    (lane, (s0 + (u - piece_u[i])).clamp(s0, s1), self.tables.options[lane as usize])
                 }
                 Piece::Change(lc) => {
                     let seg = dense.segment_at(u);
@@ -802,7 +853,7 @@ impl<'m> RoutePlanner<'m> {
         for (w, c) in waypoints.iter_mut().zip(polyline.cum_lengths()) {
             w.distance_m = *c;
         }
-        Ok(Route { waypoints, spacing_m: spacing, polyline })
+        Ok(Route::from_parts(waypoints, spacing, polyline))
     }
 }
 

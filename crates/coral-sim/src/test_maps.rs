@@ -6,9 +6,7 @@
 //! junction areas whose connector lanes carry `junction = Some(..)`, and
 //! traffic-light controllers with stop lines on the incoming lanes.
 //!
-//! This file is compiled into the library's tests (`crate::test_maps`) and
-//! included by `benches/map.rs` with `#[path]`; it only uses `crate::geom` and
-//! `crate::map`, which the bench re-exports from `coral_sim`.
+//! This file is compiled into the library's tests only (`crate::test_maps`).
 
 use crate::geom::{cross, left_normal, Vec2};
 use crate::map::{

@@ -5,11 +5,14 @@ use crate::error::{Result, SimError};
 use crate::map::{Map, MapSpec, Surface};
 use crate::scene::{Obstacle, ObstacleClass, ObstacleShape, Scene};
 use crate::geom::Vec2;
+use crate::route::{PlannerTables, RoutePlanner};
 
 #[derive(Debug)]
 pub struct World {
     pub map: Map,
     pub scene: Scene,
+    /// Routing tables of `map`, built once: every episode reset plans a route.
+    pub planner_tables: PlannerTables,
 }
 
 impl World {
@@ -29,7 +32,13 @@ impl World {
             }
         }
         let scene = Scene::new(obstacles)?;
-        Ok(World { map, scene })
+        let planner_tables = PlannerTables::new(&map);
+        Ok(World { map, scene, planner_tables })
+    }
+
+    /// A route planner over this world's map.
+    pub fn planner(&self) -> RoutePlanner<'_> {
+        RoutePlanner::with_tables(&self.map, &self.planner_tables)
     }
 
     /// A built-in procedural town (`preset` from [`crate::town::PRESETS`]).

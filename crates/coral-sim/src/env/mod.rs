@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{EnvConfig, StageParams, TerminationReason};
 use crate::episode::EpisodeSpec;
 use crate::error::Result;
-use crate::geom::{to_local, wrap_angle, Vec2};
+use crate::geom::{to_local, wrap_angle, Projection, Vec2};
 use crate::layout::{off, scale, N_WAYPOINTS};
 use crate::lidar::Lidar;
 use crate::map::{LaneHit, LaneId, LaneType, LightState};
@@ -67,7 +67,8 @@ pub struct Env {
     episode: Option<EpisodeSpec>,
     stops: Vec<RouteStop>,
     hits: Vec<LaneHit>,
-    // Route tracking.
+    // Route tracking: the last projection of the vehicle on the route.
+    proj: Projection,
     route_seg: usize,
     s_m: f64,
     remaining_m: f64,
@@ -107,6 +108,7 @@ impl Env {
             episode: None,
             stops: Vec::with_capacity(16),
             hits: Vec::with_capacity(16),
+            proj: Projection { s: 0.0, t: 0.0, segment: 0, dist2: 0.0 },
             route_seg: 0,
             s_m: 0.0,
             remaining_m: 0.0,
@@ -161,7 +163,8 @@ impl Env {
 
     /// Samples an episode at the current stage's distances.
     pub fn sample_episode(&self, seed: u64) -> Result<EpisodeSpec> {
-        let sampler = crate::episode::EpisodeSampler::new(&self.world.map, self.cfg.sampler)?;
+        let w = &*self.world;
+        let sampler = crate::episode::EpisodeSampler::with_planner(&w.map, w.planner(), self.cfg.sampler)?;
         sampler.sample(seed, self.cfg.stage.d_min_m, self.cfg.stage.d_max_m)
     }
 
@@ -186,6 +189,7 @@ impl Env {
         self.route_seg = 0;
         let p = self.vehicle.state().position;
         let proj = episode.route.track(&p, 0);
+        self.proj = proj;
         self.route_seg = proj.segment;
         self.s_m = proj.s;
         self.remaining_m = episode.route.length_m() - proj.s;
@@ -243,13 +247,14 @@ impl Env {
         // Route progress.
         let prev_s = self.s_m;
         let proj = route.track(&p, self.route_seg);
+        self.proj = proj;
         self.route_seg = proj.segment;
         self.s_m = proj.s;
         let remaining = (route.length_m() - proj.s).max(0.0);
         let progress = self.remaining_m - remaining;
         self.remaining_m = remaining;
         let e_lat = proj.t;
-        let route_heading = route.polyline().heading_at(proj.s);
+        let route_heading = route.heading_at(proj.s);
         let heading_error = wrap_angle(st.yaw_rad - route_heading);
         let curvature = route.curvature_at(proj.s);
         let wps = &route.waypoints;
@@ -503,14 +508,14 @@ impl Env {
             obs[off::WAYPOINTS + 2 * k] = clip(l.x / scale::WAYPOINT_M, -3.0, 3.0);
             obs[off::WAYPOINTS + 2 * k + 1] = clip(l.y / scale::WAYPOINT_M, -3.0, 3.0);
         }
-        let proj = route.track(&p, self.route_seg);
+        let proj = self.proj;
         obs[off::LATERAL] = clip(proj.t / scale::LATERAL_M, -3.0, 3.0);
         let last = wps.last().expect("route has waypoints");
         let g = to_local(&Vec2::new(last.x, last.y), &p, st.yaw_rad);
         obs[off::GOAL_X] = clip(g.x / scale::GOAL_M, -2.0, 2.0);
         obs[off::GOAL_Y] = clip(g.y / scale::GOAL_M, -2.0, 2.0);
         obs[off::GOAL_DIST] = clip(self.remaining_m / scale::GOAL_M, 0.0, 2.0);
-        let he = wrap_angle(st.yaw_rad - route.polyline().heading_at(proj.s));
+        let he = wrap_angle(st.yaw_rad - route.heading_at(proj.s));
         obs[off::ALIGN] = he.cos() as f32;
         obs[off::CURV] = clip(route.curvature_at(proj.s) * scale::CURVATURE_M, -1.0, 1.0);
 
