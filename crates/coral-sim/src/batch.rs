@@ -444,6 +444,19 @@ mod tests {
     }
 
     #[test]
+    fn a_thousand_envs() {
+        let mut b = BatchEnv::new(grid_world(), cfg(), 1024, 0, EpisodeSource::Sampled { base_seed: 9 }).unwrap();
+        b.reset(None).unwrap();
+        let mut acts = vec![0.0; 3 * 1024];
+        for _ in 0..5 {
+            b.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+            b.step(&acts).unwrap();
+        }
+        assert_eq!(b.obs().len(), 1024 * b.obs_dim());
+        assert!(b.quantities().chunks(N_QUANTITIES).all(|q| q[crate::quantities::Q::EpisodeStep as usize] == 5.0));
+    }
+
+    #[test]
     fn bad_construction_is_rejected() {
         assert!(BatchEnv::new(grid_world(), cfg(), 0, 1, EpisodeSource::Sampled { base_seed: 0 }).is_err());
         assert!(BatchEnv::new(grid_world(), cfg(), 1, 1, EpisodeSource::List(Arc::new(vec![]))).is_err());
