@@ -18,14 +18,17 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# Rebuilds the extension in place whenever Rust sources changed.
+# Rebuilds the extension in place whenever Rust sources changed (the
+# editable install from `setup` already points Python at python/).
 build: setup
-	VIRTUAL_ENV=$(CURDIR)/$(VENV) $(BIN)/maturin develop --release --quiet
+	VIRTUAL_ENV=$(CURDIR)/$(VENV) $(BIN)/maturin develop --release --quiet --skip-install
 
 test-rust:
 	cargo test --workspace --exclude coral-py
 
 test-python: build
+	$(BIN)/python -m mypy.stubtest coral._sim
+	$(BIN)/python -m mypy python/coral
 	$(BIN)/python -m pytest -q
 
 test: test-rust test-python

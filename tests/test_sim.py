@@ -11,11 +11,6 @@ import coral
 from coral import BatchEnv, World
 
 
-@pytest.fixture(scope="module")
-def world() -> World:
-    return World.town(coral.DEFAULT_PRESET, 0)
-
-
 def test_presets_and_world_info(world: World) -> None:
     presets = coral.town_presets()
     assert presets[0] == coral.DEFAULT_PRESET and len(presets) >= 3

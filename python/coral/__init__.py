@@ -5,6 +5,9 @@ The compiled core lives in :mod:`coral._sim`; this package re-exports its
 public names.
 """
 
+import os as _os
+
+from coral import _sim
 from coral._sim import (
     DEFAULT_PRESET,
     N_QUANTITIES,
@@ -29,6 +32,9 @@ __all__ = [
     "DEFAULT_PRESET",
     "N_QUANTITIES",
     "BatchEnv",
+    "CoralEnv",
+    "ObservationLayout",
+    "RewardFn",
     "ConfigError",
     "CoralError",
     "EpisodeError",
@@ -44,3 +50,11 @@ __all__ = [
     "termination_reasons",
     "town_presets",
 ]
+
+from coral.env import CoralEnv, ObservationLayout, RewardFn, register_envs
+
+register_envs()
+
+# Thread pools do not survive fork(): a child process must not wait on
+# workers that only exist in its parent.
+_os.register_at_fork(after_in_child=_sim._after_fork_in_child)

@@ -1,9 +1,30 @@
 """Type stubs of the compiled simulator module (crates/coral-py)."""
 
-from typing import Any
+from typing import Any, final
 
 import numpy as np
 import numpy.typing as npt
+
+__all__ = [
+    "CoralError",
+    "ConfigError",
+    "MapError",
+    "EpisodeError",
+    "NoRouteError",
+    "InputError",
+    "ParseError",
+    "World",
+    "BatchEnv",
+    "town_presets",
+    "quantity_names",
+    "termination_reasons",
+    "observation_layout",
+    "default_config",
+    "_after_fork_in_child",
+    "DEFAULT_PRESET",
+    "N_QUANTITIES",
+    "__version__",
+]
 
 __version__: str
 DEFAULT_PRESET: str
@@ -30,6 +51,7 @@ class InputError(CoralError):
 class ParseError(CoralError):
     """A JSON document (config, episode) could not be parsed."""
 
+@final
 class World:
     """A road map with its static scene, shared by environments."""
 
@@ -43,6 +65,7 @@ class World:
     def sample_episodes(self, n: int, d_min_m: float, d_max_m: float, seed: int = 0) -> list[str]:
         """`n` episode specs (JSON) with route lengths in [d_min_m, d_max_m]."""
 
+@final
 class BatchEnv:
     """N environments stepped in parallel in Rust.
 
@@ -51,21 +74,22 @@ class BatchEnv:
     what you keep.
     """
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         world: World,
         n_envs: int,
         config: str = "{}",
         seed: int = 0,
         threads: int = 0,
         episodes: list[str] | None = None,
-    ) -> None: ...
+    ) -> BatchEnv: ...
     @property
     def n_envs(self) -> int: ...
     @property
     def obs_dim(self) -> int: ...
     def reset(self, seed: int | None = None) -> None:
-        """Restarts every env (from base seed `seed` when given)."""
+        """Starts a new episode in every env; with `seed`, restarts each env's
+        episode stream from base seed `seed` (env i uses seed + i)."""
     def step(self, actions: npt.NDArray[np.float32]) -> None:
         """Steps every env with a C-contiguous float32 (n_envs, 3) array."""
     def obs(self) -> npt.NDArray[np.float32]: ...
@@ -86,3 +110,4 @@ def quantity_names() -> list[str]: ...
 def termination_reasons() -> list[tuple[int, str]]: ...
 def observation_layout(n_lidar: int = 64) -> list[dict[str, Any]]: ...
 def default_config() -> str: ...
+def _after_fork_in_child() -> None: ...

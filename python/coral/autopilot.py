@@ -93,11 +93,20 @@ def drive(
     return tally
 
 
-def print_progress(done: int, total: int) -> None:
-    sys.stderr.write(f"\r  episodes {done}/{total}")
-    if done >= total:
-        sys.stderr.write("\n")
-    sys.stderr.flush()
+class Progress:
+    """Progress on stderr: a live counter on a terminal, every 10 % otherwise."""
+
+    def __init__(self, label: str = "episodes") -> None:
+        self.label = label
+        self.decile = -1
+
+    def __call__(self, done: int, total: int) -> None:
+        if sys.stderr.isatty():
+            sys.stderr.write(f"\r  {self.label} {done}/{total}" + ("\n" if done >= total else ""))
+        elif done * 10 // max(total, 1) > self.decile:
+            self.decile = done * 10 // max(total, 1)
+            sys.stderr.write(f"  {self.label} {done}/{total}\n")
+        sys.stderr.flush()
 
 
 def demo(preset: str, town_seed: int, episodes: int, n_envs: int, seed: int) -> dict[str, float]:
@@ -107,7 +116,7 @@ def demo(preset: str, town_seed: int, episodes: int, n_envs: int, seed: int) -> 
     print(f"town {info['name']}: {info['lanes']['driving']} driving lanes, {info['junctions']} junctions, "
           f"{info['traffic_lights']} traffic lights, {info['obstacles']} obstacles")
     print(f"reference autopilot, {episodes} Stage-4 episodes (100-150 m), {n_envs} envs")
-    tally = drive(world, episodes, n_envs=n_envs, seed=seed, progress=print_progress)
+    tally = drive(world, episodes, n_envs=n_envs, seed=seed, progress=Progress())
     table = tally.table()
     for k, v in table.items():
         print(f"  {k:22s} {v:.2f}" if isinstance(v, float) else f"  {k:22s} {v}")

@@ -98,7 +98,10 @@ impl PyBatchEnv {
             Ok(())
         };
         copy2(&self.obs, self.inner.obs())?;
-        copy2(&self.terminal_obs, self.inner.terminal_obs())?;
+        // Terminal observations only change where an episode ended.
+        if self.inner.done().iter().any(|&d| d != 0) {
+            copy2(&self.terminal_obs, self.inner.terminal_obs())?;
+        }
         copy2(&self.quantities, self.inner.quantities())?;
         let copy1 = |dst: &Py<PyArray1<u8>>, src: &[u8]| -> PyResult<()> {
             let b = dst.bind(py);
@@ -172,7 +175,9 @@ impl PyBatchEnv {
         self.inner.obs_dim()
     }
 
-    /// Restarts every env (from base seed `seed` when given).
+    /// Starts a new episode in every env. With `seed`, every env's episode
+    /// stream restarts from base seed `seed` (env i uses seed + i); without,
+    /// each env goes on to the next episode of its stream.
     #[pyo3(signature = (seed = None))]
     fn reset(&mut self, py: Python<'_>, seed: Option<u64>) -> PyResult<()> {
         let inner = &mut self.inner;
@@ -293,6 +298,12 @@ impl PyBatchEnv {
     }
 }
 
+/// Called in a child process after `fork()`; see `coral/__init__.py`.
+#[pyfunction]
+fn _after_fork_in_child() {
+    coral_sim::batch::note_fork_in_child();
+}
+
 /// Names of the built-in town presets (the default first).
 #[pyfunction]
 fn town_presets() -> Vec<&'static str> {
@@ -352,6 +363,7 @@ fn _sim(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(termination_reasons, m)?)?;
     m.add_function(wrap_pyfunction!(observation_layout, m)?)?;
     m.add_function(wrap_pyfunction!(default_config, m)?)?;
+    m.add_function(wrap_pyfunction!(_after_fork_in_child, m)?)?;
     m.add("DEFAULT_PRESET", coral_sim::town::DEFAULT_PRESET)?;
     m.add("N_QUANTITIES", N_QUANTITIES)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

@@ -8,6 +8,8 @@
 
 use std::sync::Arc;
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use rayon::prelude::*;
 
 use crate::config::{EnvConfig, StageParams, TerminationReason};
@@ -40,6 +42,17 @@ const MIN_ENVS_PER_TASK: usize = 4;
 /// One env's share of every buffer in a step, with its index.
 type StepRow<'a> = (usize, (((((( &'a mut Slot, &'a mut [f32]), &'a mut [f32]), &'a mut [f32]), &'a mut u8), &'a mut u8), &'a Action));
 
+/// Bumped in a forked child process: thread pools made before the fork have
+/// no threads there (fork copies only the calling thread), so a batch made
+/// before it rebuilds its pool instead of waiting on workers that are gone.
+static FORK_GENERATION: AtomicU64 = AtomicU64::new(0);
+
+/// Call in the child after `fork()` (the Python binding registers it with
+/// `os.register_at_fork`).
+pub fn note_fork_in_child() {
+    FORK_GENERATION.fetch_add(1, Ordering::SeqCst);
+}
+
 /// Runs `f` in `pool`, or in rayon's global pool when there is none.
 fn in_pool<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Send) -> R {
     match pool {
@@ -71,6 +84,10 @@ pub struct BatchEnv {
     pool: Option<rayon::ThreadPool>,
     /// `threads == 1`: step in the calling thread, no pool hand-off.
     serial: bool,
+    /// Requested thread count (0 = all cores) and the fork generation the
+    /// pool belongs to.
+    threads: usize,
+    pool_generation: u64,
     source: EpisodeSource,
     obs_dim: usize,
     obs: Vec<f32>,
@@ -92,14 +109,12 @@ impl BatchEnv {
                 return Err(SimError::config("episodes", "[]", "episode list is empty"));
             }
         }
+        let generation = FORK_GENERATION.load(Ordering::SeqCst);
         let pool = match threads {
-            0 | 1 => None,
-            t => Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(t)
-                    .build()
-                    .map_err(|e| SimError::config("threads", t, e.to_string()))?,
-            ),
+            // After a fork rayon's global pool has no workers in this process.
+            0 if generation == 0 => None,
+            1 => None,
+            t => Some(build_pool(t)?),
         };
         let mut slots = Vec::with_capacity(n_envs);
         for _ in 0..n_envs {
@@ -110,6 +125,8 @@ impl BatchEnv {
             slots,
             pool,
             serial: threads == 1,
+            threads,
+            pool_generation: generation,
             source,
             obs_dim,
             obs: vec![0.0; n_envs * obs_dim],
@@ -190,12 +207,15 @@ impl BatchEnv {
         Ok(())
     }
 
-    /// Restarts every env. With `seed`, sampling restarts from that base
-    /// seed (a list source restarts from its first episode).
+    /// Starts a new episode in every env, abandoning the current ones. With
+    /// `seed`, each env's episode stream restarts (sampling from that base
+    /// seed, a list from its first entries); without, each env goes on to
+    /// the next episode of its stream.
     pub fn reset(&mut self, seed: Option<u64>) -> Result<()> {
         if let (Some(s), EpisodeSource::Sampled { base_seed }) = (seed, &mut self.source) {
             *base_seed = s;
         }
+        self.ensure_pool()?;
         let source = self.source.clone();
         let n = self.slots.len();
         let dim = self.obs_dim;
@@ -204,8 +224,11 @@ impl BatchEnv {
         self.quantities.fill(0.0);
         let pool = self.pool.as_ref();
         let serial = self.serial;
+        let restart = seed.is_some();
         let work = |(i, (slot, o)): (usize, (&mut Slot, &mut [f32]))| {
-            slot.started = 0;
+            if restart {
+                slot.started = 0;
+            }
             slot.summary = None;
             start_next(slot, i, n, &source, o)
         };
@@ -232,6 +255,7 @@ impl BatchEnv {
             let act = Action { steer: a[0], throttle: a[1], brake: a[2] };
             self.actions[i] = act.clamped().map_err(|e| SimError::input(format!("env {i}: {e}")))?;
         }
+        self.ensure_pool()?;
         let source = &self.source;
         let dim = self.obs_dim;
         let work = |(i, ((((((slot, o), t), q), d), r), a)): StepRow<'_>| -> Result<()> {
@@ -278,6 +302,16 @@ impl BatchEnv {
         }
     }
 
+    /// Rebuilds the pool in a process forked after it was made.
+    fn ensure_pool(&mut self) -> Result<()> {
+        let generation = FORK_GENERATION.load(Ordering::SeqCst);
+        if generation != self.pool_generation && !self.serial {
+            self.pool = Some(build_pool(self.threads)?);
+            self.pool_generation = generation;
+        }
+        Ok(())
+    }
+
     /// The reference autopilot's action for every env (n_envs x 3).
     pub fn autopilot_actions(&self, params: &crate::agents::AutopilotParams, out: &mut [f32]) -> Result<()> {
         if out.len() != 3 * self.slots.len() {
@@ -292,6 +326,14 @@ impl BatchEnv {
         }
         Ok(())
     }
+}
+
+/// A pool of `threads` workers (0 = one per core).
+fn build_pool(threads: usize) -> Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| SimError::config("threads", threads, e.to_string()))
 }
 
 /// Starts env i's next episode, or marks it idle when its list share is done.

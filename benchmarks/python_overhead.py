@@ -1,0 +1,69 @@
+"""How much the Python VecEnv adds over the raw Rust batch step.
+
+Times `BatchEnv.step` (the compiled module alone) and `CoralVecEnv.step`
+(the stable-baselines3 VecEnv: action checks, reward callable, observation
+copy, infos) on the default town with the autopilot driving; the autopilot's
+actions are computed outside the timed region.
+
+Run: .venv/bin/python benchmarks/python_overhead.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from coral import DEFAULT_PRESET, BatchEnv, World
+from coral.env import QUANTITY
+from coral.vec_env import CoralVecEnv
+
+
+def progress_reward(q: np.ndarray, done: np.ndarray, reasons: np.ndarray) -> np.ndarray:
+    return q[:, QUANTITY["progress"]]
+
+
+progress_reward.reset = lambda n: None  # type: ignore[attr-defined]
+
+
+def time_raw(world: World, n: int, steps: int) -> float:
+    env = BatchEnv(world, n, seed=1)
+    total = 0.0
+    for _ in range(steps):
+        a = env.autopilot_actions().copy()
+        t = time.perf_counter()
+        env.step(a)
+        total += time.perf_counter() - t
+    return total / steps
+
+
+def time_vec(world: World, n: int, steps: int) -> float:
+    env = CoralVecEnv(n, reward_fn=progress_reward, world=world, seed=1)  # type: ignore[arg-type]
+    env.reset()
+    total = 0.0
+    for _ in range(steps):
+        a = env.autopilot_actions()
+        t = time.perf_counter()
+        env.step(a)
+        total += time.perf_counter() - t
+    return total / steps
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args()
+    world = World.town(DEFAULT_PRESET, 0)
+    print("| N | raw BatchEnv.step | CoralVecEnv.step | overhead |")
+    print("|---|---|---|---|")
+    for n in (16, 64, 256):
+        raw = min(time_raw(world, n, args.steps) for _ in range(args.repeats))
+        vec = min(time_vec(world, n, args.steps) for _ in range(args.repeats))
+        print(f"| {n} | {raw * 1e6:.0f} µs ({n / raw / 1e3:.0f}k steps/s) | {vec * 1e6:.0f} µs "
+              f"({n / vec / 1e3:.0f}k steps/s) | {100 * (vec - raw) / raw:+.1f} % |")
+
+
+if __name__ == "__main__":
+    main()
