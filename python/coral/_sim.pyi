@@ -62,6 +62,8 @@ class World:
     def name(self) -> str: ...
     def info(self) -> dict[str, Any]:
         """Lanes by type, junctions, lights, obstacles and bounds of the map."""
+    def geometry(self) -> dict[str, Any]:
+        """Lanes, junction outlines, lights and obstacles (JSON) for drawing."""
     def sample_episodes(self, n: int, d_min_m: float, d_max_m: float, seed: int = 0) -> list[str]:
         """`n` episode specs (JSON) with route lengths in [d_min_m, d_max_m]."""
 
@@ -100,6 +102,10 @@ class BatchEnv:
     def active(self) -> list[bool]: ...
     def summaries(self) -> list[dict[str, Any] | None]: ...
     def episode(self, i: int) -> str | None: ...
+    def poses(self) -> npt.NDArray[np.float64]:
+        """(n_envs, 3) vehicle poses: x, y in metres, yaw in radians."""
+    def light_states(self, i: int) -> list[int]:
+        """State of every light for env i: 1 green, 2 yellow, 3 red."""
     def set_stage(self, stage: str) -> None:
         """Sets the curriculum stage parameters (JSON) of every env."""
     def autopilot_actions(self) -> npt.NDArray[np.float32]:

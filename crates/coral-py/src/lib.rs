@@ -60,6 +60,56 @@ impl PyWorld {
         Ok(d)
     }
 
+    /// The map's geometry for drawing: lanes (type, centerline, boundaries,
+    /// marks, junction), junction outlines, obstacles (as JSON-like dicts)
+    /// and traffic lights (position, controller, group, stop lines).
+    fn geometry<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let m = &self.inner.map;
+        let pts = |p: &[coral_sim::geom::Vec2]| -> Vec<(f64, f64)> { p.iter().map(|q| (q.x, q.y)).collect() };
+        let lanes = PyList::empty(py);
+        for l in m.lanes() {
+            let d = PyDict::new(py);
+            d.set_item("id", l.id)?;
+            d.set_item("road", l.road_id)?;
+            d.set_item("type", l.kind.name())?;
+            d.set_item("centerline", pts(l.centerline.points()))?;
+            d.set_item("left", pts(l.left_boundary.points()))?;
+            d.set_item("right", pts(l.right_boundary.points()))?;
+            d.set_item("left_mark", format!("{:?}", l.left_mark).to_lowercase())?;
+            d.set_item("right_mark", format!("{:?}", l.right_mark).to_lowercase())?;
+            d.set_item("junction", l.junction)?;
+            lanes.append(d)?;
+        }
+        let junctions = PyList::empty(py);
+        for j in m.junctions() {
+            junctions.append(pts(&j.outline))?;
+        }
+        let lights = PyList::empty(py);
+        for l in m.lights() {
+            let d = PyDict::new(py);
+            d.set_item("id", l.id)?;
+            d.set_item("position", (l.position.x, l.position.y))?;
+            d.set_item("controller", l.controller)?;
+            d.set_item("group", l.group)?;
+            let stops = PyList::empty(py);
+            for s in &l.stop_lines {
+                let lane = m.lane(s.lane);
+                let a = lane.centerline.frame_to_world(s.s, 0.5 * lane.width_at(s.s));
+                let b = lane.centerline.frame_to_world(s.s, -0.5 * lane.width_at(s.s));
+                stops.append(((a.x, a.y), (b.x, b.y)))?;
+            }
+            d.set_item("stop_lines", stops)?;
+            lights.append(d)?;
+        }
+        let obstacles = serde_json::to_string(self.inner.scene.obstacles()).expect("obstacles serialize");
+        let d = PyDict::new(py);
+        d.set_item("lanes", lanes)?;
+        d.set_item("junctions", junctions)?;
+        d.set_item("lights", lights)?;
+        d.set_item("obstacles_json", obstacles)?;
+        Ok(d)
+    }
+
     /// Samples `n` episodes with route lengths in [d_min_m, d_max_m]; each is
     /// returned as its JSON spec. Episode k uses seed `mix(seed, k)`.
     #[pyo3(signature = (n, d_min_m, d_max_m, seed = 0))]
@@ -267,6 +317,33 @@ impl PyBatchEnv {
             }
         }
         Ok(out)
+    }
+
+    /// Vehicle pose of every env, (n_envs, 3): x, y (m), yaw (rad).
+    fn poses<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let n = self.inner.n_envs();
+        let a = PyArray2::zeros(py, [n, 3], false);
+        {
+            let mut w = a.readwrite();
+            let s = w.as_slice_mut().expect("fresh array is contiguous");
+            for i in 0..n {
+                let st = self.inner.env(i).vehicle().state();
+                s[3 * i..3 * i + 3].copy_from_slice(&[st.position.x, st.position.y, st.yaw_rad]);
+            }
+        }
+        a
+    }
+
+    /// State of every traffic light as seen by env i: 1 green, 2 yellow, 3 red.
+    fn light_states(&self, i: usize) -> PyResult<Vec<u32>> {
+        if i >= self.inner.n_envs() {
+            return Err(errors::InputError::new_err(format!("env index {i} out of range ({} envs)", self.inner.n_envs())));
+        }
+        Ok(self.inner.env(i).light_states().into_iter().map(|s| match s {
+            coral_sim::map::LightState::Green => 1,
+            coral_sim::map::LightState::Yellow => 2,
+            coral_sim::map::LightState::Red => 3,
+        }).collect())
     }
 
     /// The current episode of env i as JSON.

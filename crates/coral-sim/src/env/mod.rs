@@ -547,6 +547,25 @@ impl Env {
         Ok(())
     }
 
+    /// Episode time, seconds.
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    /// State of every traffic light of the map at the current time.
+    pub fn light_states(&self) -> Vec<LightState> {
+        let map = &self.world.map;
+        let offsets = self.episode.as_ref().map(|e| e.light_offsets_s.as_slice()).unwrap_or(&[]);
+        map.lights()
+            .iter()
+            .map(|l| {
+                let c = &map.controllers()[l.controller as usize];
+                let t = self.time_s + offsets.get(l.controller as usize).copied().unwrap_or(0.0);
+                c.state(l.group, t)
+            })
+            .collect()
+    }
+
     /// Privileged view for the reference autopilot.
     pub fn autopilot_view(&self) -> Option<crate::agents::AutopilotView<'_>> {
         let ep = self.episode.as_ref()?;
