@@ -94,11 +94,14 @@ class CoralVecEnv(VecEnv):
         if done.any():
             terminal = sim.terminal_obs()
             summaries = sim.summaries()
+            terms = getattr(self.reward_fn, "finished_terms", None)
             for i in np.flatnonzero(done):
                 info = infos[i]
                 info["terminal_observation"] = terminal[i].copy()
                 info["TimeLimit.truncated"] = bool(done[i] == TRUNCATED)
                 info["episode_summary"] = summaries[i]
+                if terms is not None and int(i) in terms:
+                    info["reward_terms"] = terms.pop(int(i))
         return obs, rewards, dones, infos
 
     def close(self) -> None:

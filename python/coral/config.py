@@ -1,0 +1,269 @@
+"""Typed training configuration, read from TOML (``configs/coral.toml``).
+
+Every section is a frozen dataclass; loading rejects unknown keys, missing
+keys and values of the wrong type, naming the file and the dotted key.
+The simulator's per-stage settings (``[[stage]]``) pass through as the JSON
+the Rust side validates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from coral._sim import ConfigError
+
+N_STAGES = 5
+
+#: The paper-faithful configuration shipped with the package's repository.
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "coral.toml"
+
+
+@dataclass(frozen=True)
+class Curriculum:
+    stage_starts: list[int]
+    budget_steps: int
+    reward_schedule: bool
+    distance_schedule: bool
+
+
+@dataclass(frozen=True)
+class Ppo:
+    learning_rate: float
+    n_steps: int
+    batch_size: int
+    n_epochs: int
+    gamma: float
+    gae_lambda: float
+    clip_range: float
+    ent_coef: float
+    vf_coef: float
+    max_grad_norm: float
+    normalize_obs: bool
+    normalize_reward: bool
+
+
+@dataclass(frozen=True)
+class PolicyNet:
+    telemetry_dim: int
+    route_dim: int
+    rules_dim: int
+    lidar_dim: int
+    fusion: list[int]
+    actor: list[int]
+    critic: list[int]
+    activation: str
+
+
+@dataclass(frozen=True)
+class Mission:
+    progress_norm_m: float
+    progress_min_speed_mps: float
+    idle_speed_mps: float
+    idle_patience_steps: list[int]
+    idle_saturation_steps: int
+    warmup_steps: int
+    warmup_stages: list[int]
+
+
+@dataclass(frozen=True)
+class RouteTerms:
+    beta: list[float]
+    lambda_heading: float
+
+
+@dataclass(frozen=True)
+class Safety:
+    v_min_mps: float
+    v_base_mps: list[float]
+    curvature_gain_m: float
+    overspeed_factor: float
+    overspeed_weight: float
+    steer_speed_threshold_mps: float
+    steer_speed_weight: float
+
+
+@dataclass(frozen=True)
+class Smoothness:
+    alpha_action: float
+    alpha_steer: float
+    alpha_throttle_brake: float
+    throttle_threshold: float
+    brake_threshold: float
+
+
+@dataclass(frozen=True)
+class Rules:
+    red_violation: float
+    stop_bonus: float
+    stop_speed_mps: float
+    resume_bonus: float
+    ramp_fraction_of_stage2: float
+
+
+@dataclass(frozen=True)
+class Terminal:
+    goal_base: float
+    goal_min_scale: float
+    goal_distance_m: float
+    goal_stage_gain: float
+    crash: float
+    timeout: float
+
+
+@dataclass(frozen=True)
+class Reward:
+    weights: list[list[float]]
+    step_clip: float
+    mission: Mission
+    route: RouteTerms
+    safety: Safety
+    smoothness: Smoothness
+    rules: Rules
+    terminal: Terminal
+
+
+@dataclass(frozen=True)
+class Train:
+    total_steps: int
+    n_envs: int
+    episode_step_limit: int
+    lidar_bins: int
+    stage_eval_episodes: int
+    stage_eval_seed: int
+    checkpoint_every_steps: int
+
+
+@dataclass(frozen=True)
+class Config:
+    curriculum: Curriculum
+    ppo: Ppo
+    policy: PolicyNet
+    reward: Reward
+    train: Train
+    #: The simulator's StageParams of stages 0-4, as TOML tables.
+    stage: list[dict[str, Any]] = field(default_factory=list)
+    source: str = ""
+
+    def stage_params(self, k: int) -> dict[str, Any]:
+        return self.stage[k]
+
+
+def _check(value: Any, tp: Any, key: str, src: str) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{src}: {key} = {value!r}: expected a number")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{src}: {key} = {value!r}: expected an integer")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{src}: {key} = {value!r}: expected true or false")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{src}: {key} = {value!r}: expected a string")
+        return value
+    if origin is list:
+        (inner,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(f"{src}: {key} = {value!r}: expected a list")
+        return [_check(v, inner, f"{key}[{i}]", src) for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{src}: {key}: expected a table")
+        return value
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, key, src)
+    raise TypeError(f"unsupported config type {tp!r}")  # a bug in this module, not in the file
+
+
+def _build(cls: Any, data: Any, prefix: str, src: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{src}: [{prefix}] must be a table")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{src}: unknown key {prefix + '.' if prefix else ''}{unknown[0]} (known: {', '.join(fields)})")
+    out = {}
+    for name, f in fields.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name not in data:
+            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+                continue
+            raise ConfigError(f"{src}: missing key {key}")
+        out[name] = _check(data[name], hints[name], key, src)
+    return cls(**out)
+
+
+def _validate(c: Config, src: str) -> None:
+    def bad(key: str, value: Any, why: str) -> ConfigError:
+        return ConfigError(f"{src}: {key} = {value!r}: {why}")
+
+    s = c.curriculum.stage_starts
+    if len(s) != N_STAGES or s[0] != 0 or any(b <= a for a, b in zip(s, s[1:])) or s[-1] >= c.curriculum.budget_steps:
+        raise bad("curriculum.stage_starts", s, f"need {N_STAGES} increasing steps from 0, below budget_steps")
+    if len(c.stage) != N_STAGES:
+        raise bad("stage", f"{len(c.stage)} tables", f"need {N_STAGES} [[stage]] tables")
+    w = c.reward.weights
+    if len(w) != N_STAGES or any(len(row) != 5 for row in w):
+        raise bad("reward.weights", w, f"need {N_STAGES} rows of 5 weights")
+    for key, lst in (("reward.mission.idle_patience_steps", c.reward.mission.idle_patience_steps),
+                     ("reward.safety.v_base_mps", c.reward.safety.v_base_mps)):
+        if len(lst) != N_STAGES:
+            raise bad(key, lst, f"need {N_STAGES} values, one per stage")
+    if len(c.reward.route.beta) != 4:
+        raise bad("reward.route.beta", c.reward.route.beta, "need 4 values")
+    if c.reward.safety.v_min_mps <= 0 or min(c.reward.safety.v_base_mps) < c.reward.safety.v_min_mps:
+        raise bad("reward.safety.v_base_mps", c.reward.safety.v_base_mps, "need v_base >= v_min > 0")
+    if c.reward.mission.progress_norm_m <= 0:
+        raise bad("reward.mission.progress_norm_m", c.reward.mission.progress_norm_m, "must be > 0")
+    t = c.train
+    if t.n_envs < 1 or c.ppo.n_steps % t.n_envs:
+        raise bad("train.n_envs", t.n_envs, f"must be >= 1 and divide ppo.n_steps ({c.ppo.n_steps})")
+    if t.total_steps < 1:
+        raise bad("train.total_steps", t.total_steps, "must be >= 1")
+    if t.lidar_bins < 0:
+        raise bad("train.lidar_bins", t.lidar_bins, "must be >= 0")
+    if c.policy.activation not in ACTIVATIONS:
+        raise bad("policy.activation", c.policy.activation, f"one of {sorted(ACTIVATIONS)}")
+
+
+ACTIVATIONS = {"relu", "tanh", "elu"}
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Reads a configuration file (default: configs/coral.toml); `overrides`
+    maps dotted keys (``train.n_envs``) to values applied before checking."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"config file not found: {p}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: invalid TOML: {e}") from None
+    for key, value in (overrides or {}).items():
+        node = data
+        *parents, last = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {key}: {part} is not a table")
+        node[last] = value
+    data.setdefault("source", str(p))
+    cfg: Config = _build(Config, data, "", str(p))
+    _validate(cfg, str(p))
+    return cfg
+
+
+def as_dict(c: Config) -> dict[str, Any]:
+    return dataclasses.asdict(c)
+

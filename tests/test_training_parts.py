@@ -1,0 +1,235 @@
+"""Reward terms, curriculum, configuration and policy shapes, against the
+paper's formulas and tables (coral-paper.tex)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import coral
+from coral.config import load_config
+from coral.curriculum import Curriculum
+from coral.env import QUANTITY, REASONS
+from coral.reward import StageAwareReward
+
+CFG = load_config()
+GOAL = next(c for c, n in REASONS.items() if n == "goal")
+COLLISION = next(c for c, n in REASONS.items() if n == "collision")
+TIMEOUT = next(c for c, n in REASONS.items() if n == "timeout")
+STUCK = next(c for c, n in REASONS.items() if n == "stuck")
+
+
+def rows(n: int = 1, **cols: float) -> np.ndarray:
+    """Quantity rows with sensible defaults: on route, aligned, 3.5 m lane."""
+    q = np.zeros((n, coral.N_QUANTITIES), dtype=np.float32)
+    q[:, QUANTITY["route_alignment"]] = 1.0
+    q[:, QUANTITY["lane_width"]] = 3.5
+    q[:, QUANTITY["episode_step"]] = 100
+    for k, v in cols.items():
+        q[:, QUANTITY[k]] = v
+    return q
+
+
+def call(r: StageAwareReward, q: np.ndarray, done: int = 0, reason: int = 0) -> np.ndarray:
+    n = len(q)
+    return r(q, np.full(n, done, dtype=np.uint8), np.full(n, reason, dtype=np.uint8))
+
+
+def test_config_holds_the_paper_tables() -> None:
+    w = CFG.reward.weights
+    assert w[0] == [1.0, 0.2, 0.6, 0.1, 0.0] and w[4] == [0.75, 1.0, 0.9, 0.3, 1.0]
+    assert CFG.reward.route.beta == [0.25, 0.75, 0.60, 0.40] and CFG.reward.route.lambda_heading == 0.25
+    assert CFG.reward.safety.v_base_mps == [4.0, 5.0, 5.5, 6.0, 6.5]
+    assert CFG.reward.mission.idle_patience_steps == [35, 35, 35, 25, 25]
+    p = CFG.ppo
+    assert (p.learning_rate, p.n_steps, p.batch_size, p.n_epochs, p.gamma, p.gae_lambda, p.clip_range,
+            p.ent_coef, p.vf_coef, p.max_grad_norm) == (1e-4, 2048, 256, 8, 0.99, 0.95, 0.2, 0.01, 0.5, 0.5)
+
+
+def test_config_rejects_unknown_and_mistyped_keys(tmp_path) -> None:
+    with pytest.raises(coral.ConfigError, match="unknown key ppo.learning_rat"):
+        load_config(overrides={"ppo.learning_rat": 1.0})
+    with pytest.raises(coral.ConfigError, match="ppo.n_epochs.*integer"):
+        load_config(overrides={"ppo.n_epochs": 2.5})
+    with pytest.raises(coral.ConfigError, match="train.n_envs"):
+        load_config(overrides={"train.n_envs": 3})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[ppo\n")
+    with pytest.raises(coral.ConfigError, match="bad.toml"):
+        load_config(bad)
+    with pytest.raises(FileNotFoundError, match="nope.toml"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_stage_boundaries() -> None:
+    c = Curriculum.from_config(CFG)
+    assert c.starts == (0, 60_000, 150_000, 250_000, 350_000)
+    assert [c.stage_at(s) for s in (0, 59_999, 60_000, 149_999, 150_000, 349_999, 350_000, 499_999)] == \
+        [0, 0, 1, 1, 2, 3, 4, 4]
+    assert c.midpoint(0) == 30_000 and c.window(4) == (350_000, 500_000)
+    small = Curriculum.from_config(CFG, 50_000)
+    assert small.starts == (0, 6_000, 15_000, 25_000, 35_000)
+    assert small.stage_at(5_999) == 0 and small.stage_at(6_000) == 1
+
+
+def test_schedule_switches_hold_stage_4() -> None:
+    on = Curriculum.from_config(CFG)
+    for overrides, reward_on, dist_on in [({}, True, True),
+                                          ({"curriculum.reward_schedule": False}, False, True),
+                                          ({"curriculum.distance_schedule": False}, True, False)]:
+        c = Curriculum.from_config(load_config(overrides=overrides))
+        for step in (0, 70_000, 200_000, 400_000):
+            assert c.stage_at(step) == on.stage_at(step), "stage windows never change"
+            assert c.reward_stage(step) == (on.stage_at(step) if reward_on else 4)
+            assert c.sim_stage(step) == (on.stage_at(step) if dist_on else 4)
+            assert c.sim_params(step)["d_min_m"] == CFG.stage[c.sim_stage(step)]["d_min_m"]
+    assert on.rule_ramp(150_000) == 0.0 and on.rule_ramp(200_000) == 1.0
+    assert math.isclose(on.rule_ramp(175_000), 0.5)
+    assert on.rule_ramp(100_000) == 1.0 and on.rule_ramp(300_000) == 1.0
+
+
+def test_progress_term_and_its_suppression() -> None:
+    r = StageAwareReward(CFG.reward, stage=0)
+    r.reset(3)
+    q = rows(3, speed=5.0)
+    q[:, QUANTITY["progress"]] = [0.175, 1.0, -0.7]
+    r(q, np.zeros(3, np.uint8), np.zeros(3, np.uint8))
+    # R_prog = clip(dd / 0.35, -1, 1); no idle penalty at speed.
+    assert np.allclose(r.last_terms["mission"], 1.0 * np.array([0.5, 1.0, -1.0]))
+    q = rows(1, speed=0.1, progress=0.3)
+    r.reset(1)
+    call(r, q)
+    assert r.last_terms["mission"][0] == 0.0, "progress suppressed below 0.2 m/s"
+
+
+def test_idle_penalty_patience_saturation_and_exemptions() -> None:
+    r = StageAwareReward(CFG.reward, stage=3)   # N_pat = 25, warm-up applies
+    r.reset(1)
+    pens = []
+    for t in range(1, 140):
+        call(r, rows(1, speed=0.0, episode_step=100 + t))
+        pens.append(r.last_terms["mission"][0] / CFG.reward.weights[3][0])
+    assert pens[24] == 0.0 and math.isclose(pens[25], -1 / 80), "starts after 25 idle steps"
+    assert math.isclose(pens[25 + 40], -41 / 80)
+    assert pens[25 + 80] == -1.0 and pens[-1] == -1.0, "saturates at -1 after 80 more"
+    # Red light in the stop zone: no penalty however long.
+    r.reset(1)
+    for t in range(200):
+        call(r, rows(1, speed=0.0, in_stop_zone=1.0, episode_step=100 + t))
+        assert r.last_terms["mission"][0] == 0.0
+    # Warm-up: stages 1-4 ignore the first 80 steps; stage 0 does not.
+    for stage, expect_pen in ((1, False), (0, True)):
+        r = StageAwareReward(CFG.reward, stage=stage)
+        r.reset(1)
+        for t in range(1, 81):
+            call(r, rows(1, speed=0.0, episode_step=t))
+        assert (r.last_terms["mission"][0] < 0) == expect_pen
+
+
+def test_route_following_terms() -> None:
+    r = StageAwareReward(CFG.reward, stage=4)
+    r.reset(1)
+    q = rows(1, route_alignment=0.8, waypoint_angle=0.3, lateral_deviation=0.7, heading_error=-0.4, lane_width=3.5,
+             speed=5.0)
+    call(r, q)
+    b1, b2, b3, b4 = 0.25, 0.75, 0.60, 0.40
+    align = b1 * 0.8 + b2 * math.cos(0.3)
+    path = 1 - 0.7 / 1.75 - 0.25 * 0.4 / (math.pi / 2)
+    assert math.isclose(r.last_terms["route"][0], 1.0 * (b3 * align + b4 * path), rel_tol=1e-5)
+
+
+def test_safety_target_speed() -> None:
+    r = StageAwareReward(CFG.reward, stage=2)
+    r.reset(2)
+    q = rows(2, speed=4.0)
+    q[:, QUANTITY["curvature"]] = [0.0, 1 / 24]
+    vt = r.target_speed(q)
+    # v_target = 2.5 + (5.5 - 2.5) (1 - clip(12 |k|))^2
+    assert np.allclose(vt, [5.5, 2.5 + 3.0 * 0.25])
+    call(r, q)
+    assert np.allclose(r.last_terms["safety"], 0.8 * (1 - np.abs(4.0 - vt) / vt), rtol=1e-5)
+    r.reset(1)
+    call(r, rows(1, speed=10.0))   # 10 > 1.25 * 5.5: overspeed penalty on top
+    base = 1 - abs(10 - 5.5) / 5.5
+    over = -0.5 * min(1.0, (10 - 1.25 * 5.5) / 5.5)
+    assert math.isclose(r.last_terms["safety"][0], 0.8 * (base + over), rel_tol=1e-5)
+
+
+def test_smoothness_terms() -> None:
+    r = StageAwareReward(CFG.reward, stage=1)
+    r.reset(1)
+    call(r, rows(1, steer=0.2, throttle=0.5, brake=0.0, speed=3))
+    # From the zero action: -0.08 ||da||^2 - 0.05 |d steer|.
+    assert math.isclose(r.last_terms["smoothness"][0], 0.15 * (-0.08 * (0.04 + 0.25) - 0.05 * 0.2), rel_tol=1e-5)
+    call(r, rows(1, steer=0.2, throttle=0.5, brake=0.5, speed=3))
+    assert math.isclose(r.last_terms["smoothness"][0], 0.15 * (-0.08 * 0.25 - 0.30), rel_tol=1e-5)
+
+
+def test_rule_terms_active_from_stage_2_with_ramp() -> None:
+    for stage, ramp, w in ((1, 1.0, 0.0), (2, 0.5, 0.25), (4, 1.0, 1.0)):
+        r = StageAwareReward(CFG.reward, stage=stage)
+        r.set_stage(stage, ramp)
+        r.reset(1)
+        call(r, rows(1, red_violation=1.0, speed=5.0))
+        assert math.isclose(r.last_terms["rules"][0], w * -8.0)
+    r = StageAwareReward(CFG.reward, stage=4)
+    r.reset(1)
+    call(r, rows(1, in_stop_zone=1.0, speed=1.0))
+    assert r.last_terms["rules"][0] == 0.0
+    call(r, rows(1, in_stop_zone=1.0, speed=0.1))
+    assert r.last_terms["rules"][0] == 1.0, "stop bonus once"
+    call(r, rows(1, in_stop_zone=1.0, speed=0.0))
+    assert r.last_terms["rules"][0] == 0.0
+    call(r, rows(1, red_resume=1.0, speed=1.0))
+    assert r.last_terms["rules"][0] == 1.0, "resume bonus"
+
+
+def test_terminal_rewards_and_clipping() -> None:
+    for stage, d0 in ((0, 12.0), (4, 120.0), (2, 50.0)):
+        r = StageAwareReward(CFG.reward, stage=stage)
+        r.reset(1)
+        call(r, rows(1, route_initial=d0, speed=5.0), done=1, reason=GOAL)
+        s_d, s_k = max(0.75, d0 / 25), 1 + 0.4 * stage
+        assert math.isclose(r.last_terms["terminal"][0], 100 * s_d * s_k, rel_tol=1e-6)
+    r = StageAwareReward(CFG.reward, stage=3)
+    r.reset(4)
+    q = rows(4, speed=5.0)
+    r(q, np.ones(4, np.uint8), np.array([COLLISION, TIMEOUT, STUCK, 0], np.uint8))
+    assert list(r.last_terms["terminal"]) == [-60.0, -10.0, 0.0, 0.0]
+    # Per-step clip to [-10, 10], terminal added outside it.
+    r = StageAwareReward(CFG.reward, stage=4)
+    r.reset(1)
+    total = call(r, rows(1, red_violation=1.0, speed=30.0, lateral_deviation=40.0), done=1, reason=COLLISION)
+    assert math.isclose(total[0], -10.0 - 60.0)
+    assert set(r.finished_terms[0]) == {"mission", "route", "safety", "smoothness", "rules", "terminal", "total"}
+
+
+def test_policy_layer_shapes() -> None:
+    import torch
+    from stable_baselines3 import PPO
+
+    from coral.policy import policy_kwargs
+    from coral.vec_env import CoralVecEnv
+    from conftest import ProgressReward
+
+    for bins, fused in ((64, 192), (0, 128), (128, 192)):
+        env = CoralVecEnv(2, reward_fn=ProgressReward(), town=coral.DEFAULT_PRESET, config={"lidar": {"n_bins": bins}})
+        model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, policy_kwargs=policy_kwargs(CFG.policy, env.layout),
+                    device="cpu")
+        pol = model.policy
+        fe = pol.features_extractor
+        shapes = {name: [tuple(m.weight.shape) for m in enc if isinstance(m, torch.nn.Linear)]
+                  for name, enc in fe.encoders.items()}
+        expect = {"telemetry": [(32, 4), (32, 32)], "route": [(64, 26), (64, 64)], "rules": [(32, 5), (32, 32)]}
+        if bins:
+            expect["lidar"] = [(64, bins), (64, 64)]
+        assert shapes == expect
+        assert [tuple(m.weight.shape) for m in fe.fusion if isinstance(m, torch.nn.Linear)] == \
+            [(1024, fused), (512, 1024), (256, 512)]
+        lin = lambda seq: [tuple(m.weight.shape) for m in seq if isinstance(m, torch.nn.Linear)]  # noqa: E731
+        assert lin(pol.mlp_extractor.policy_net) == [(128, 256), (64, 128)]
+        assert lin(pol.mlp_extractor.value_net) == [(128, 256), (64, 128)]
+        assert tuple(pol.action_net.weight.shape) == (3, 64) and tuple(pol.value_net.weight.shape) == (1, 64)
+        assert pol.share_features_extractor
