@@ -7,7 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.deps-installed
 
-.PHONY: setup build test test-rust test-python demo bench clean
+.PHONY: setup build test test-rust test-python train demo bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,10 @@ test-python: build
 	$(BIN)/python -m pytest -q
 
 test: test-rust test-python
+
+# The main job: CORAL on the built-in default town (500k steps).
+train: build
+	$(BIN)/coral train
 
 demo: build
 	$(BIN)/coral demo

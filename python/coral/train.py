@@ -146,7 +146,9 @@ class CoralCallback(BaseCallback):
         n = self.cfg.train.stage_eval_episodes
         seed = self.cfg.train.stage_eval_seed + 2 * k + (when == "end")
         episodes = sample_episode_list(self.world, n, params["d_min_m"], params["d_max_m"], seed=seed)
-        results = evaluate(self.policy_fn, self.world, episodes, stage=params, n_envs=min(n, 16))
+        # The policy's observation size, and the run's step limit as timeout.
+        extra = {"lidar": {"n_bins": self.cfg.train.lidar_bins}, "max_steps": self.cfg.train.episode_step_limit}
+        results = evaluate(self.policy_fn, self.world, episodes, stage=params, n_envs=min(n, 16), config=extra)
         lines = [json.dumps({**r, "stage": k, "when": when, "global_step": step}) for r in results]
         atomic.write_text(path, "\n".join(lines) + "\n")
         ok = sum(r["success"] for r in results)

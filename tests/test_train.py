@@ -1,0 +1,84 @@
+"""End to end: `coral train` with a tiny budget passes through all five
+stages, writes stage evaluations and checkpoints, and resumes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from coral.cli import main
+from coral.config import load_config
+from coral.train import RunSpec, train
+
+TINY = {
+    "train.stage_eval_episodes": 2,
+    "train.episode_step_limit": 150,
+    "train.checkpoint_every_steps": 2048,
+}
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    return list(csv.DictReader(path.read_text().splitlines()))
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    cfg = load_config(overrides=TINY)
+    train(RunSpec(config=cfg, map="compact", out=out, seed=0, total_steps=6144, progress=False))
+    return out
+
+
+def test_run_passes_all_stages_and_records_them(run_dir: Path) -> None:
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert meta["system"] == "coral" and meta["total_steps"] == 6144 and meta["map"] == "compact-0"
+    assert meta["stage_starts"] == [0, 737, 1843, 3072, 4301]
+    stages = [int(r["stage"]) for r in rows(run_dir / "progress.csv")]
+    assert stages == sorted(stages) and stages[-1] == 4, stages
+    for k in range(5):
+        for when in ("mid", "end"):
+            lines = (run_dir / "stage_evals" / f"stage{k}_{when}.jsonl").read_text().splitlines()
+            assert len(lines) == 2
+            r = json.loads(lines[0])
+            assert r["stage"] == k and r["when"] == when and "success" in r and r["global_step"] > 0
+    final = json.loads((run_dir / "final" / "state.json").read_text())
+    assert final["global_step"] >= 6144
+    assert (run_dir / "final" / "model.zip").is_file() and (run_dir / "final" / "vecnormalize.pkl").is_file()
+    assert any((run_dir / "checkpoints").glob("step_*/model.zip"))
+    assert any((run_dir / "tb").rglob("events.out.tfevents.*"))
+
+
+def test_resume_continues_from_the_newest_checkpoint(run_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "resumed"
+    shutil.copytree(run_dir, out)
+    shutil.rmtree(out / "final")
+    for d in (out / "checkpoints").glob("step_*"):
+        if json.loads((d / "state.json").read_text())["global_step"] > 2048:
+            shutil.rmtree(d)
+    cfg = load_config(overrides=TINY)
+    train(RunSpec(config=cfg, map="compact", out=out, seed=0, total_steps=6144, resume=True, progress=False))
+    steps = [int(r["global_step"]) for r in rows(out / "progress.csv")]
+    assert steps == sorted(steps) and len(steps) == len(set(steps)), "no update recorded twice"
+    assert json.loads((out / "final" / "state.json").read_text())["global_step"] >= 6144
+    # The resumed normalizer kept its statistics.
+    import pickle
+
+    with open(out / "final" / "vecnormalize.pkl", "rb") as f:
+        norm = pickle.load(f)
+    assert norm.obs_rms.count > 6144
+
+
+def test_cli_refuses_to_overwrite_and_resumes_a_finished_run(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--map", "compact", "--out", str(run_dir), "--steps", "6144"]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert main(["train", "--map", "compact", "--out", str(run_dir), "--steps", "6144", "--resume", "--quiet"]) == 0
+    assert "complete" in capsys.readouterr().err
+
+
+def test_cli_bad_override_names_the_key(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--out", str(tmp_path / "x"), "--set", "ppo.learnin_rate=1"]) == 2
+    assert "ppo.learnin_rate" in capsys.readouterr().err
