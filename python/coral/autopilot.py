@@ -10,61 +10,31 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from coral._sim import BatchEnv, World
+from coral.evaluate import eval_config
+from coral.metrics import summarize
 
-#: The paper's Stage-4 mission (100-150 m) under its evaluation-mode
-#: termination (goal, collision, 600-step stuck, 5000-step timeout).
-STAGE4_EVAL = {
-    "mode": "eval",
-    "stage": {
-        "d_min_m": 100.0,
-        "d_max_m": 150.0,
-        "tolerances": {
-            "sidewalk_steps": None,
-            "off_road_steps": None,
-            "off_route_steps": None,
-            "opposite_lane_steps": None,
-            "stuck_steps": None,
-        },
-        "off_route": {
-            "margin_m": 1.0,
-            "curvature_margin_m": 1.0,
-            "junction_margin_m": 1.0,
-            "patience_steps": 10,
-            "immediate_lane_widths": 1.5,
-        },
-    },
-}
+def __getattr__(name: str) -> Any:
+    """``STAGE4_EVAL``: the paper's Stage-4 mission (100-150 m) under its
+    evaluation-mode termination (goal, collision, 600-step stuck, 5000-step
+    timeout), with the Stage-4 off-route criterion of ``configs/coral.toml``
+    (read when first used; see :func:`coral.evaluate.eval_config`)."""
+    if name == "STAGE4_EVAL":
+        return eval_config()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
 class Tally:
-    """Running totals over finished episodes."""
+    """Finished episode summaries, in the order they finished."""
 
     episodes: list[dict[str, Any]] = field(default_factory=list)
 
     def add(self, summary: dict[str, Any]) -> None:
         self.episodes.append(summary)
 
-    def table(self) -> dict[str, float]:
-        n = len(self.episodes)
-        steps = sum(e["steps"] for e in self.episodes)
-        if n == 0:
-            return {"episodes": 0}
-        reasons: dict[str, int] = {}
-        for e in self.episodes:
-            reasons[e["reason"]] = reasons.get(e["reason"], 0) + 1
-        return {
-            "episodes": n,
-            "success_pct": 100.0 * sum(e["success"] for e in self.episodes) / n,
-            "collision_pct": 100.0 * sum(e["collision"] for e in self.episodes) / n,
-            "off_route_pct": 100.0 * sum(e["off_route_steps"] for e in self.episodes) / max(steps, 1),
-            "mean_lateral_m": sum(e["mean_lateral_m"] * e["steps"] for e in self.episodes) / max(steps, 1),
-            "lane_invasion_pct": 100.0 * sum(e["lane_invasions"] for e in self.episodes) / max(steps, 1),
-            "red_encounters": sum(e["red_encounters"] for e in self.episodes),
-            "red_violations": sum(e["red_violations"] for e in self.episodes),
-            "route_completion_pct": 100.0 * sum(e["route_completion"] for e in self.episodes) / n,
-            **{f"ended_{k}": v for k, v in sorted(reasons.items())},
-        }
+    def table(self) -> dict[str, Any]:
+        """The paper's metrics over the episodes (:func:`coral.metrics.summarize`)."""
+        return summarize(self.episodes)
 
 
 def drive(
@@ -80,7 +50,7 @@ def drive(
     Episodes are the first `episodes` to finish, in env order within a step,
     so the result is deterministic for a given seed and env count.
     """
-    env = BatchEnv(world, n_envs, json.dumps(config or STAGE4_EVAL), seed=seed)
+    env = BatchEnv(world, n_envs, json.dumps(config or eval_config()), seed=seed)
     tally = Tally()
     while len(tally.episodes) < episodes:
         env.step(env.autopilot_actions())
@@ -119,6 +89,8 @@ def demo(preset: str, town_seed: int, episodes: int, n_envs: int, seed: int) -> 
     tally = drive(world, episodes, n_envs=n_envs, seed=seed, progress=Progress())
     table = tally.table()
     for k, v in table.items():
+        if k == "ended":
+            v = ", ".join(f"{r} {c}" for r, c in v.items() if c) or "none"
         print(f"  {k:22s} {v:.2f}" if isinstance(v, float) else f"  {k:22s} {v}")
     print(f"  wall time              {time.perf_counter() - t0:.1f} s")
     return table

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
+from typing import Any
 
 from coral._sim import DEFAULT_PRESET, CoralError, town_presets
 
@@ -12,6 +15,164 @@ def _demo(args: argparse.Namespace) -> int:
     from coral.autopilot import demo
 
     demo(args.town, args.town_seed, args.episodes, args.envs, args.seed)
+    return 0
+
+
+# -- policies ---------------------------------------------------------------------
+
+
+def find_run_json(model_dir: Path) -> Path | None:
+    """The run.json of the training run a model directory belongs to: in
+    the directory itself, its parent (RUN/final) or grandparent
+    (RUN/checkpoints/STEP)."""
+    for d in (model_dir, model_dir.parent, model_dir.parent.parent):
+        if (d / "run.json").is_file():
+            return d / "run.json"
+    return None
+
+
+def model_lidar_bins(model_dir: Path, run_json: Path | None) -> int:
+    """LiDAR bins a saved model expects: run.json's ``lidar_bins``, else its
+    observation size minus the 35 non-LiDAR dimensions."""
+    if run_json is not None:
+        try:
+            bins = json.loads(run_json.read_text(encoding="utf-8")).get("lidar_bins")
+        except json.JSONDecodeError as e:
+            raise CoralError(f"{run_json}: not JSON ({e.msg})") from None
+        if isinstance(bins, int) and bins >= 0:
+            return bins
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    from coral.models import MODEL_FILE
+
+    data, _, _ = load_from_zip_file(model_dir / MODEL_FILE, load_data=True, device="cpu")
+    space = (data or {}).get("observation_space")
+    shape = getattr(space, "shape", None)
+    if not shape:
+        raise CoralError(f"{model_dir / MODEL_FILE}: no observation space recorded; pass --lidar-bins")
+    return int(shape[0]) - 35
+
+
+def _policy(args: argparse.Namespace) -> tuple[Any, str, Path | None, Path | None, int | None]:
+    """(policy, label, model dir, run.json, lidar bins) from the policy flags."""
+    if args.autopilot:
+        return "autopilot", "autopilot", None, None, None
+    if args.random:
+        return "random", "random", None, None, None
+    from coral.models import load_policy, resolve_model_dir
+
+    d = resolve_model_dir(args.model).resolve()
+    run_json = find_run_json(d)
+    bins = args.lidar_bins if args.lidar_bins is not None else model_lidar_bins(d, run_json)
+    return load_policy(d), f"model {d}", d, run_json, bins
+
+
+def _add_policy_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--autopilot", action="store_true", help="the simulator's reference autopilot")
+    g.add_argument("--random", action="store_true", help="uniform random actions (seeded by --seed)")
+    g.add_argument("--model", metavar="RUN_OR_CHECKPOINT_DIR",
+                   help="a trained model: a run directory (its final/) or a directory holding model.zip")
+    p.add_argument("--lidar-bins", type=int, default=None,
+                   help="LiDAR bins of the environment (default: the model's run.json or observation size; 64)")
+
+
+def _stage(args: argparse.Namespace) -> dict[str, Any]:
+    from coral.evaluate import stage_params
+
+    return stage_params(args.stage, args.config)
+
+
+# -- coral eval ---------------------------------------------------------------------
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from coral.eval_run import EvalRequest, map_spec_of_world_name, run_eval
+    from coral.evaluate import episode_info, load_episode_list
+
+    stage = _stage(args)
+    maps = [m.strip() for m in args.maps.split(",") if m.strip()] if args.maps else []
+    if not maps:
+        if args.episodes:
+            world_name = episode_info(load_episode_list(args.episodes)[0])["map"]
+            spec = map_spec_of_world_name(world_name)
+            if spec is None:
+                raise CoralError(f"{args.episodes}: episodes of map {world_name!r}; name the map with --maps")
+            maps = [spec]
+        else:
+            maps = [DEFAULT_PRESET]
+    policy, label, model_dir, run_json, bins = _policy(args)
+    config: dict[str, Any] = {}
+    if bins is not None:
+        config["lidar"] = {"n_bins": bins}
+    req = EvalRequest(
+        policy=policy, policy_label=label, maps=maps, out=Path(args.out), stage=args.stage, stage_params=stage,
+        config=config, episodes_file=Path(args.episodes) if args.episodes else None, n=args.n,
+        d_min_m=args.d_min if args.d_min is not None else stage["d_min_m"],
+        d_max_m=args.d_max if args.d_max is not None else stage["d_max_m"],
+        seed=args.seed, n_envs=args.envs, threads=args.threads, redo=args.redo, model=model_dir,
+        run_json=run_json, quiet=args.quiet)
+    summary = run_eval(req)
+    if not args.quiet:
+        from coral.eval_run import cross_town_table
+
+        print(cross_town_table(summary).to_markdown("#"))
+        print(f"wrote {req.out / 'summary.md'}, summary.csv, summary.json and <map>/results.jsonl")
+    return 0
+
+
+# -- coral report ---------------------------------------------------------------------
+
+
+def _report(args: argparse.Namespace) -> int:
+    from coral.report import build_report
+
+    written = build_report(args.sources, Path(args.out), factorial=args.factorial or [], lidar=args.lidar or [],
+                           config=args.config)
+    for p in written:
+        print(p)
+    return 0
+
+
+# -- coral render ---------------------------------------------------------------------
+
+
+def _render(args: argparse.Namespace) -> int:
+    from coral.evaluate import episode_info, load_episode_list
+    from coral.maps import load_world
+    from coral.render import render_episode
+
+    if args.episode:
+        try:
+            spec = json.dumps(json.loads(Path(args.episode).read_text(encoding="utf-8")), separators=(",", ":"))
+        except FileNotFoundError:
+            raise CoralError(f"{args.episode}: episode file not found") from None
+        except json.JSONDecodeError as e:
+            raise CoralError(f"{args.episode}: not JSON ({e.msg})") from None
+        what = args.episode
+    else:
+        eps = load_episode_list(args.episodes)
+        if not 0 <= args.index < len(eps):
+            raise CoralError(f"--index {args.index}: {args.episodes} holds episodes 0..{len(eps) - 1}")
+        spec = eps[args.index]
+        what = f"{args.episodes} #{args.index}"
+    map_arg = args.map
+    if map_arg is None:
+        from coral.eval_run import map_spec_of_world_name
+
+        world_name = episode_info(spec)["map"]
+        map_arg = map_spec_of_world_name(world_name)
+        if map_arg is None:
+            raise CoralError(f"{what}: episode of map {world_name!r}; name the map with --map")
+    world = load_world(map_arg)
+    policy, label, _, _, bins = _policy(args)
+    config: dict[str, Any] = {"lidar": {"n_bins": bins}} if bins is not None else {}
+    out = render_episode(world, spec, policy, Path(args.out), stage=_stage(args), config=config, every=args.every,
+                         size_px=args.size, view_m=args.view_m, overview=args.overview, gif=args.gif, mp4=args.mp4,
+                         title=f"{label} | {what}", seed=args.seed, quiet=args.quiet)
+    print(f"{out['frames']} frames in {args.out} ({out['reason']} after {out['steps']} steps)")
+    for p in out["files"]:
+        print(p)
     return 0
 
 
@@ -25,14 +186,81 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--envs", type=int, default=16, help="parallel environments")
     d.add_argument("--seed", type=int, default=0, help="episode sampling seed")
     d.set_defaults(func=_demo)
+
+    e = sub.add_parser(
+        "eval", help="evaluate a policy on fixed episode lists (the paper's protocol)",
+        description="Plays each episode of a list once with a deterministic policy under the evaluation-mode "
+                    "termination (goal, collision, 600-step stuck, 5000-step timeout) and writes per-episode "
+                    "results and the paper's metrics. Reruns resume: finished episodes are not replayed.")
+    _add_policy_flags(e)
+    e.add_argument("--maps", default=None,
+                   help=f"comma-separated maps: built-in towns ({', '.join(town_presets())}, NAME:SEED) or .xodr "
+                        f"paths (default: {DEFAULT_PRESET}, or the map of --episodes)")
+    src = e.add_mutually_exclusive_group()
+    src.add_argument("--episodes", metavar="FILE", help="replay this episode list (JSON Lines) instead of sampling")
+    src.add_argument("--n", type=int, default=100, help="episodes to sample per map (default 100)")
+    e.add_argument("--d-min", type=float, default=None, help="shortest route, m (default: the stage's, 100 at Stage 4)")
+    e.add_argument("--d-max", type=float, default=None, help="longest route, m (default: the stage's, 150 at Stage 4)")
+    e.add_argument("--stage", type=int, default=4, help="curriculum stage whose off-route criterion and route "
+                                                         "lengths apply (default 4)")
+    e.add_argument("--config", default=None, help="CORAL config with the [[stage]] tables (default configs/coral.toml)")
+    e.add_argument("--seed", type=int, default=0, help="episode sampling seed (and random-policy seed)")
+    e.add_argument("--envs", type=int, default=16, help="parallel environments")
+    e.add_argument("--threads", type=int, default=0, help="stepping threads (0 = all cores)")
+    e.add_argument("--out", required=True, help="evaluation directory")
+    e.add_argument("--redo", action="store_true", help="replay every episode, discarding earlier results")
+    e.add_argument("--quiet", action="store_true", help="no progress output")
+    e.set_defaults(func=_eval)
+
+    r = sub.add_parser(
+        "report", help="the paper's tables and learning curves from run and evaluation directories",
+        description="SOURCES are training run directories (run.json; stage_evals/, progress.csv), evaluation "
+                    "directories (summary.json) or RUN:EVAL pairs naming the run an evaluation belongs to. Runs "
+                    "give the per-stage table and learning curves, evaluations the cross-town table. --factorial "
+                    "and --lidar take evaluations of final models on one replayed list (EVAL with a run.json "
+                    "inside, as `coral eval --model RUN` copies it, or RUN:EVAL) and give the ablation tables.")
+    r.add_argument("sources", nargs="*", metavar="SOURCE", help="RUN, EVAL or RUN:EVAL")
+    r.add_argument("--factorial", nargs="+", metavar="RUN:EVAL", help="reward x distance schedule ablation")
+    r.add_argument("--lidar", nargs="+", metavar="RUN:EVAL", help="LiDAR bins ablation")
+    r.add_argument("--config", default=None, help="CORAL config for the stage route lengths (default configs/coral.toml)")
+    r.add_argument("--out", required=True, help="report directory")
+    r.set_defaults(func=_report)
+
+    v = sub.add_parser(
+        "render", help="replay one episode with a policy and draw top-down frames",
+        description="Replays an episode on one environment (evaluation mode) and writes PNG frames of a "
+                    "vehicle-centred top-down view (lanes, marks, obstacles, lights, route, LiDAR sectors, HUD), "
+                    "an overview.png of the whole route, and optionally a GIF and an MP4.")
+    what = v.add_mutually_exclusive_group(required=True)
+    what.add_argument("--episode", metavar="SPEC.json", help="one episode spec (JSON)")
+    what.add_argument("--episodes", metavar="FILE", help="an episode list (JSON Lines); pick one with --index")
+    v.add_argument("--index", type=int, default=0, help="episode of --episodes to replay (default 0)")
+    v.add_argument("--map", default=None, help="map of the episode (default: from the episode's map name)")
+    _add_policy_flags(v)
+    v.add_argument("--stage", type=int, default=4, help="stage whose off-route criterion applies (default 4)")
+    v.add_argument("--config", default=None, help="CORAL config with the [[stage]] tables")
+    v.add_argument("--seed", type=int, default=0, help="random-policy seed")
+    v.add_argument("--out", required=True, help="output directory (frames/, overview.png, replay.gif, replay.mp4)")
+    v.add_argument("--every", type=int, default=4, help="draw every N-th step (default 4: 5 frames per second "
+                                                         "of driving)")
+    v.add_argument("--size", type=int, default=640, help="frame size, pixels (default 640)")
+    v.add_argument("--view-m", type=float, default=60.0, help="width of the vehicle-centred view, m (default 60)")
+    v.add_argument("--overview", action="store_true", help="frames show the whole route instead of following "
+                                                           "the vehicle")
+    v.add_argument("--gif", action="store_true", help="also write replay.gif")
+    v.add_argument("--mp4", action="store_true", help="also write replay.mp4 (imageio-ffmpeg)")
+    v.add_argument("--quiet", action="store_true", help="no progress output")
+    v.set_defaults(func=_render)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    from coral.metrics import ResultError
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except CoralError as e:
+    except (CoralError, FileNotFoundError, ResultError) as e:
         print(f"coral: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
