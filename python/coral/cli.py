@@ -59,8 +59,13 @@ def _policy(args: argparse.Namespace) -> tuple[Any, str, Path | None, Path | Non
         return "autopilot", "autopilot", None, None, None
     if args.random:
         return "random", "random", None, None, None
+    import torch
+
     from coral.models import load_policy, resolve_model_dir
 
+    # A small MLP on a batch of at most --envs rows runs fastest on one
+    # thread; more would compete with the simulator's stepping threads.
+    torch.set_num_threads(1)
     d = resolve_model_dir(args.model).resolve()
     run_json = find_run_json(d)
     bins = args.lidar_bins if args.lidar_bins is not None else model_lidar_bins(d, run_json)

@@ -52,7 +52,7 @@ from coral._sim import ConfigError
 from coral.atomic import write_text
 from coral.eval_run import RUN_FILE, SUMMARY_FILE, metric_columns, read_jsonl
 from coral.metrics import COLUMNS, MeanCI, fisher_exact_p, mean_ci, summarize
-from coral.tables import Column, Table
+from coral.tables import Column, Table, format_p
 
 #: Display names of the systems (run.json "system").
 SYSTEMS = {"coral": "CORAL", "e2e_ppo": "E2E PPO", "curla_ppo": "CuRLA-Inspired PPO"}
@@ -425,7 +425,7 @@ def factorial_table(entries: Sequence[Evaluation]) -> Table | None:
     cols = [Column("configuration", "Configuration", align="left"), Column("reward", "Reward", align="left"),
             Column("distance", "Distance", align="left"), Column("success_pct", "P_succ (%)", 1),
             Column("route_completion_pct", "P_comp (%)", 2), Column("collision_pct", "P_coll (%)", 1, markdown=False),
-            Column("p_fisher", "p (vs Full)", 2), Column("episodes", "Episodes"),
+            Column("p_fisher", "p (vs Full)", 2, fmt=format_p), Column("episodes", "Episodes"),
             Column("successes", "successes", markdown=False)]
     if multi:
         cols.append(Column("seeds", "Seeds"))
@@ -470,7 +470,7 @@ def lidar_table(entries: Sequence[Evaluation]) -> Table | None:
             Column("ang_res", "Ang. Res.", data=False), Column("ang_res_deg", "ang_res_deg", markdown=False),
             Column("obs_dim", "Obs. Dim."), Column("success_pct", "P_succ (%)", 1),
             Column("collision_pct", "P_coll (%)", 1), Column("mean_lateral_m", "e_lat (m)", 2),
-            Column("p_fisher", "p (vs 64)", 2), Column("episodes", "Episodes"),
+            Column("p_fisher", "p (vs 64)", 2, fmt=format_p), Column("episodes", "Episodes"),
             Column("successes", "successes", markdown=False)]
     if multi:
         cols.append(Column("seeds", "Seeds"))

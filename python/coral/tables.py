@@ -14,7 +14,7 @@ import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from coral.atomic import write_json, write_text
 from coral.metrics import MeanCI
@@ -36,6 +36,8 @@ class Column:
     markdown: bool = True
     data: bool = True
     align: str = "right"
+    #: Markdown formatting of a plain number (instead of ``decimals``).
+    fmt: Callable[[float], str] | None = None
 
 
 @dataclass
@@ -56,7 +58,7 @@ class Table:
         out.append("| " + " | ".join(c.header for c in cols) + " |")
         out.append("|" + "|".join(":---" if c.align == "left" else "---:" for c in cols) + "|")
         for r in self.rows:
-            out.append("| " + " | ".join(format_cell(r.get(c.key), c.decimals) for c in cols) + " |")
+            out.append("| " + " | ".join(_md_cell(r.get(c.key), c) for c in cols) + " |")
         if self.notes:
             out.append("")
             out.extend(self.notes)
@@ -107,6 +109,21 @@ class Table:
         write_text(paths[1], self.to_csv())
         write_json(paths[2], self.to_json())
         return paths
+
+
+def _md_cell(v: Any, c: Column) -> str:
+    if c.fmt is not None and isinstance(v, (int, float)) and not isinstance(v, bool):
+        return c.fmt(float(v))
+    return format_cell(v, c.decimals)
+
+
+def format_p(p: float) -> str:
+    """A p-value as the paper prints them (two decimals), small ones bounded."""
+    if p < 0.001:
+        return "< 0.001"
+    if p < 0.01:
+        return f"{p:.3f}"
+    return f"{p:.2f}"
 
 
 def _num(v: Any) -> float | None:

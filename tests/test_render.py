@@ -1,0 +1,89 @@
+"""Replay pictures: recording, frames, GIF/MP4, whole-map overview."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from coral import World
+from coral.cli import main
+from coral.evaluate import evaluate, sample_episode_list, save_episode_list
+from coral.render import ROAD, VEHICLE, Painter, record_episode, render_map
+
+
+@pytest.fixture(scope="module")
+def episode(world: World) -> str:
+    return sample_episode_list(world, 1, 20.0, 40.0, seed=2)[0]
+
+
+def test_record_matches_evaluation(world: World, episode: str) -> None:
+    rp = record_episode(world, episode, "autopilot", every=10)
+    want = evaluate("autopilot", world, [episode], n_envs=1)[0]
+    assert rp.summary["steps"] == want["steps"] and rp.summary["reason"] == want["reason"] == "goal"
+    assert len(rp.trail) == want["steps"] + 1
+    steps = [f.step for f in rp.frames]
+    assert steps[0] == 0 and steps[-1] == want["steps"] and all(s % 10 == 0 for s in steps[:-1])
+    assert rp.frames[-1].reason == "goal" and rp.frames[0].reason is None
+    f = rp.frames[1]
+    assert f.lidar_m.shape == (64,) and np.all((f.lidar_m >= 0) & (f.lidar_m <= 30.0))
+    assert len(f.lights) == len(world.geometry()["lights"]) and set(f.lights) <= {1, 2, 3}
+    # The first frame is the start pose.
+    start = json.loads(episode)["start"]
+    assert (rp.frames[0].x, rp.frames[0].y) == pytest.approx((start["x"], start["y"]))
+
+
+def test_frame_shows_vehicle_and_road(world: World, episode: str) -> None:
+    rp = record_episode(world, episode, "autopilot", every=20, config={"lidar": {"n_bins": 16}})
+    assert rp.frames[1].lidar_m.shape == (16,)
+    img = Painter(world).frame(rp, 1, size_px=320)
+    assert img.size == (320, 320) and img.mode == "RGB"
+    px = np.asarray(img).reshape(-1, 3)
+    # The vehicle's red and the road's grey are both on the picture.
+    assert (np.abs(px - np.array(VEHICLE)).sum(axis=1) < 40).sum() > 50
+    assert (np.abs(px - np.array(ROAD)).sum(axis=1) < 30).sum() > 1000
+    # The vehicle is drawn at the centre of the vehicle-centred view.
+    centre = np.asarray(img)[150:170, 150:170].reshape(-1, 3)
+    assert (np.abs(centre - np.array(VEHICLE)).sum(axis=1) < 40).any()
+
+
+def test_cli_render_frames_gif_mp4(tmp_path: Path, world: World, episode: str) -> None:
+    lst = tmp_path / "l.jsonl"
+    save_episode_list(lst, [episode, episode])
+    out = tmp_path / "r"
+    assert main(["render", "--episodes", str(lst), "--index", "1", "--autopilot", "--out", str(out), "--every", "25",
+                 "--size", "200", "--gif", "--mp4", "--quiet"]) == 0
+    frames = sorted((out / "frames").glob("frame_*.png"))
+    steps = evaluate("autopilot", world, [episode], n_envs=1)[0]["steps"]
+    assert len(frames) == len(range(0, steps, 25)) + (0 if steps % 25 == 0 else 1)
+    assert frames[0].name == "frame_00000.png" and frames[-1].name == f"frame_{steps:05d}.png"
+    for f in frames:
+        with Image.open(f) as im:
+            assert im.size == (200, 200)
+    with Image.open(out / "replay.gif") as g:
+        assert g.format == "GIF" and g.size == (200, 200) and g.n_frames == len(frames)
+    with Image.open(out / "overview.png") as ov:
+        assert ov.size == (900, 900)
+    mp4 = out / "replay.mp4"
+    assert mp4.stat().st_size > 1000 and mp4.read_bytes()[4:8] == b"ftyp"
+    assert not [p for p in out.iterdir() if p.name.startswith(".")], "no temporary files left"
+
+
+def test_cli_render_single_spec_and_errors(tmp_path: Path, episode: str, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = tmp_path / "ep.json"
+    spec.write_text(json.dumps(json.loads(episode), indent=1))
+    out = tmp_path / "r"
+    assert main(["render", "--episode", str(spec), "--random", "--out", str(out), "--every", "400", "--size", "128",
+                 "--overview", "--quiet"]) == 0
+    assert (out / "frames" / "frame_00000.png").is_file()
+    assert main(["render", "--episodes", str(tmp_path / "none.jsonl"), "--autopilot", "--out", str(out)]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_render_map(tmp_path: Path) -> None:
+    p = render_map(World.town("compact", 0), tmp_path / "map.png", size_px=512)
+    with Image.open(p) as im:
+        assert im.format == "PNG" and im.height in (511, 512, 513) and im.width > 512  # map + legend panel
