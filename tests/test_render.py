@@ -87,3 +87,31 @@ def test_render_map(tmp_path: Path) -> None:
     p = render_map(World.town("compact", 0), tmp_path / "map.png", size_px=512)
     with Image.open(p) as im:
         assert im.format == "PNG" and im.height in (511, 512, 513) and im.width > 512  # map + legend panel
+
+
+def test_map_layer_draws_every_shape() -> None:
+    from coral.render import OBSTACLE, MapLayer, View
+
+    g = {
+        "lanes": [{"type": "driving", "left": [(-20, 2), (20, 2)], "right": [(-20, -2), (20, -2)],
+                   "left_mark": "doublesolid", "right_mark": "broken", "junction": None}],
+        "junctions": [[(5, 5), (9, 5), (9, 9)]],
+        "lights": [{"position": (0, -3), "stop_lines": [((0, 2), (0, -2))]}],
+        "obstacles_json": json.dumps([
+            {"shape": {"type": "polygon", "points": [[-10, 5], [-6, 5], [-6, 9], [-10, 9]]}, "height_m": 5,
+             "class": "building"},
+            {"shape": {"type": "circle", "center": [8, -6], "radius_m": 1.0}, "height_m": 5, "class": "tree"},
+            {"shape": {"type": "box", "center": [-8, -6], "half_length_m": 1, "half_width_m": 1, "yaw_rad": 0.5},
+             "height_m": 1, "class": "parked_vehicle"},
+        ]),
+    }
+    layer = MapLayer.from_geometry(g)
+    assert len(layer.obstacles) == 3 and layer.classes == {"building": 1, "tree": 1, "parked_vehicle": 1}
+    img = Image.new("RGB", (200, 200), (0, 0, 0))
+    view = View(0.0, 0.0, 5.0, 200, 200)
+    layer.draw(img, view, [3])
+    a = np.asarray(img)
+    px = lambda x, y: tuple(a[int(100 - 5 * y), int(100 + 5 * x)])  # noqa: E731
+    assert px(-8, 7) == OBSTACLE["building"][0] and px(8, -6) == OBSTACLE["tree"][0]
+    assert px(-8, -6) == OBSTACLE["parked_vehicle"][0] and px(-15, 0) == ROAD
+    assert px(0, 0.9) == (240, 40, 40), "the stop line takes its light's state (red)"

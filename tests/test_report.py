@@ -241,3 +241,25 @@ def test_learning_curves(tmp_path: Path) -> None:
     (b / "progress.csv").write_text("global_step,ep_rew_mean\n100,abc\n")
     with pytest.raises(coral.ConfigError, match=r"progress\.csv:2: column 'ep_rew_mean': 'abc'"):
         build_report([str(b)], out)
+
+
+def test_stage_evals_written_by_training_feed_the_report(tmp_path: Path) -> None:
+    from coral import World
+    from coral.evaluate import load_stages
+    from coral.stage_evals import record_stage_eval, stage_eval_path
+
+    run = make_run(tmp_path / "run", run_json())
+    world = World.town("grid", 0)
+    stages = load_stages()
+    for k in (0, 1):
+        for when in ("mid", "end"):
+            rows = record_stage_eval(run, "autopilot", world, k, when, stages[k], global_step=1000 * k, n=3)
+            assert len(rows) == 3 and all(r["stage"] == k and r["when"] == when for r in rows)
+    lines = stage_eval_path(run, 1, "end").read_text().splitlines()
+    assert len(lines) == 3 and json.loads(lines[0])["global_step"] == 1000
+    out = tmp_path / "rep"
+    build_report([str(run)], out)
+    rows = json.loads((out / "per_stage.json").read_text())["rows"]
+    assert [(r["stage_k"], r["episodes"], r["success_pct"]) for r in rows] == [(0, 6, 100.0), (1, 6, 100.0)]
+    with pytest.raises(coral.ConfigError, match="when 'late'"):
+        stage_eval_path(run, 0, "late")

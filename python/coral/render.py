@@ -9,7 +9,7 @@ vehicle, ``view_m`` metres wide):
 * lane marks: solid white, broken white dashed (3 m on, 6 m off), double
   solid yellow;
 * obstacles by class (buildings tan, trees green, poles black, curbs grey,
-  others purple; shapes circle / box / polygon from
+  walls brown-grey, bollards orange, parked vehicles blue, others purple; shapes circle / box / polygon from
   ``World.geometry()["obstacles_json"]``);
 * traffic-light stop lines coloured by the light's state (green / yellow /
   red) with the light's post;
@@ -69,6 +69,9 @@ OBSTACLE: dict[str, tuple[RGB, RGB]] = {
     "tree": ((58, 125, 68), (30, 80, 40)),
     "pole": ((25, 25, 25), (0, 0, 0)),
     "curb": ((165, 165, 160), (165, 165, 160)),
+    "wall": ((120, 105, 95), (70, 60, 55)),
+    "bollard": ((240, 150, 30), (60, 40, 10)),
+    "parked_vehicle": ((70, 110, 170), (30, 50, 90)),
 }
 OTHER_OBSTACLE: tuple[RGB, RGB] = ((130, 90, 180), (80, 50, 120))
 
@@ -195,7 +198,12 @@ class MapLayer:
 
     @classmethod
     def of(cls, world: World) -> MapLayer:
-        g = world.geometry()
+        return cls.from_geometry(world.geometry())
+
+    @classmethod
+    def from_geometry(cls, g: Mapping[str, Any]) -> MapLayer:
+        """From ``World.geometry()``'s dict (lanes, junctions, lights,
+        obstacles_json)."""
         me = cls()
         boxes = []
         seen_marks: set[tuple[Any, ...]] = set()
@@ -241,7 +249,7 @@ class MapLayer:
                 me.obstacles.append(_Shape("poly", poly, 0.0, fill, outline))
                 obs_boxes.append(_bbox(poly))
             elif sh["type"] == "polygon":
-                poly = _arr(sh.get("points") or sh.get("vertices") or [])
+                poly = _arr(sh["points"])
                 if len(poly) >= 3:
                     me.obstacles.append(_Shape("poly", poly, 0.0, fill, outline))
                     obs_boxes.append(_bbox(poly))
@@ -565,7 +573,8 @@ def render_episode(world: World, spec: str, policy: Policy, out: Path, *, stage:
     ms = int(round(every * 50))
     if gif:
         g = out / "replay.gif"
-        pal = [im.convert("P", palette=Image.Palette.ADAPTIVE, colors=192) for im in images]
+        palette = _gif_palette(images)
+        pal = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in images]
         with atomic_path(g, suffix=".gif") as tmp:
             pal[0].save(tmp, format="GIF", save_all=True, append_images=pal[1:], duration=ms, loop=0, optimize=False)
         files.append(g)
@@ -573,6 +582,25 @@ def render_episode(world: World, spec: str, policy: Policy, out: Path, *, stage:
         files.append(write_mp4(images, out / "replay.mp4", fps=1000.0 / ms))
     return {"frames": len(rp.frames), "reason": rp.summary.get("reason"), "steps": len(rp.trail) - 1,
             "summary": rp.summary, "files": files}
+
+
+def _gif_palette(images: Sequence[Image.Image]) -> Image.Image:
+    """One 256-colour palette for all GIF frames, from three frames and
+    large swatches of the signal colours (so a few pixels of a green light
+    keep their colour)."""
+    sample = [images[0], images[len(images) // 2], images[-1]]
+    w, h = sum(im.width for im in sample), max(im.height for im in sample)
+    keys: list[RGB] = [*LIGHT.values(), VEHICLE, ROUTE[:3], TRAIL, YELLOW, WHITE, ROAD, SIDEWALK, GRASS]
+    sw = max(8, w // len(keys))
+    strip = Image.new("RGB", (max(w, sw * len(keys)), h + sw), (0, 0, 0))
+    x = 0
+    for im in sample:
+        strip.paste(im.convert("RGB"), (x, 0))
+        x += im.width
+    d = ImageDraw.Draw(strip)
+    for k, c in enumerate(keys):
+        d.rectangle([k * sw, h, (k + 1) * sw, h + sw], fill=c)
+    return strip.quantize(colors=256, method=Image.Quantize.MEDIANCUT)
 
 
 def write_mp4(images: Sequence[Image.Image], path: Path, fps: float) -> Path:

@@ -52,6 +52,7 @@ from coral._sim import ConfigError
 from coral.atomic import write_text
 from coral.eval_run import RUN_FILE, SUMMARY_FILE, metric_columns, read_jsonl
 from coral.metrics import COLUMNS, MeanCI, fisher_exact_p, mean_ci, summarize
+from coral.stage_evals import STAGE_EVALS
 from coral.tables import Column, Table, format_p
 
 #: Display names of the systems (run.json "system").
@@ -63,7 +64,6 @@ RUN_FIELDS: dict[str, type] = {
     "distance_schedule": bool, "lidar_bins": int, "config": str,
 }
 
-STAGE_EVALS = "stage_evals"
 PROGRESS = "progress.csv"
 
 
@@ -298,7 +298,8 @@ def per_stage_table(runs: Sequence[Run], config: str | Path | None = None) -> Ta
              "criterion, so it compares methods within a stage, not stages with each other."]
     if multi:
         notes.append(_SEED_NOTE)
-    return Table("per_stage", "Per-stage comparison in the training town", cols, rows, notes)
+    towns = ", ".join(sorted({str(r.info["map"]) for r in runs}))
+    return Table("per_stage", f"Per-stage comparison in the training town ({towns})", cols, rows, notes)
 
 
 def _eval_groups(evals: Sequence[Evaluation]) -> list[tuple[str, list[Evaluation]]]:
