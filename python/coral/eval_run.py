@@ -188,7 +188,7 @@ def _check_settings(out: Path, settings: dict[str, Any]) -> None:
                 "use another --out or pass --redo")
 
 
-def _episode_list(req: EvalRequest, world: World, spec: str, mapdir: Path) -> list[str]:
+def _episode_list(req: EvalRequest, world: World, spec: str) -> list[str]:
     if req.episodes_file is not None:
         eps = load_episode_list(req.episodes_file)
         for lineno, e in enumerate(eps, 1):
@@ -222,7 +222,7 @@ def eval_map(req: EvalRequest, spec: str, say: _Printer) -> dict[str, Any]:
     label = map_label(spec)
     mapdir = req.out / label
     world = load_world(spec)
-    episodes = _episode_list(req, world, spec, mapdir)
+    episodes = _episode_list(req, world, spec)
     ep_path, res_path = mapdir / EPISODES_FILE, mapdir / RESULTS_FILE
     if req.redo:
         finished: dict[int, dict[str, Any]] = {}

@@ -110,7 +110,7 @@ def sample_episode_list(world: World, n: int, d_min_m: float = 100.0, d_max_m: f
 def save_episode_list(path: str | Path, episodes: Sequence[str]) -> None:
     """Writes ``episodes`` as JSON Lines (one spec per line), atomically."""
     with atomic_open(path) as f:
-        for i, e in enumerate(episodes):
+        for e in episodes:
             if "\n" in e:
                 e = json.dumps(json.loads(e), separators=(",", ":"))
             f.write(e.strip() + "\n")

@@ -445,7 +445,7 @@ def _draw_dynamic(img: Image.Image, view: View, rp: Replay, upto: int, f: Frame,
     over = Image.new("RGBA", img.size, (0, 0, 0, 0))
     d = ImageDraw.Draw(over)
     if len(rp.route) >= 2:
-        d.line(view.px(rp.route), fill=ROUTE, width=view.w(0.6, 2), joint="curve")
+        d.line(view.px(rp.route), fill=ROUTE, width=view.w(0.6, 4 * SS), joint="curve")
     gx, gy = view.px(rp.route[-1:])[0]
     r = rp.goal_radius_m * view.px_per_m
     d.ellipse([gx - r, gy - r, gx + r, gy + r], outline=ROUTE[:3] + (255,), width=view.w(0.25, 2))
@@ -456,7 +456,7 @@ def _draw_dynamic(img: Image.Image, view: View, rp: Replay, upto: int, f: Frame,
     d = ImageDraw.Draw(img)
     tr = rp.trail[: upto + 1, :2]
     if len(tr) >= 2:
-        d.line(view.px(tr), fill=TRAIL, width=view.w(0.3, 2), joint="curve")
+        d.line(view.px(tr), fill=TRAIL, width=view.w(0.3, 2 * SS), joint="curve")
     body = _box(f.x, f.y, rp.vehicle_length_m / 2, rp.vehicle_width_m / 2, f.yaw)
     d.polygon(view.px(body), fill=VEHICLE, outline=(20, 20, 20), width=max(1, view.w(0.08)))
     c, s = math.cos(f.yaw), math.sin(f.yaw)
