@@ -79,7 +79,7 @@ class Progress:
         sys.stderr.flush()
 
 
-def demo(preset: str, town_seed: int, episodes: int, n_envs: int, seed: int) -> dict[str, float]:
+def demo(preset: str, town_seed: int, episodes: int, n_envs: int, seed: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     world = World.town(preset, town_seed)
     info = world.info()
@@ -91,6 +91,8 @@ def demo(preset: str, town_seed: int, episodes: int, n_envs: int, seed: int) -> 
     for k, v in table.items():
         if k == "ended":
             v = ", ".join(f"{r} {c}" for r, c in v.items() if c) or "none"
+        elif v is None:
+            v = "- (undefined)"
         print(f"  {k:22s} {v:.2f}" if isinstance(v, float) else f"  {k:22s} {v}")
     print(f"  wall time              {time.perf_counter() - t0:.1f} s")
     return table
