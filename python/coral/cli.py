@@ -32,8 +32,6 @@ def _parse_override(text: str) -> tuple[str, object]:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from coral.config import load_config
     from coral.train import RunSpec, train
 
@@ -42,6 +40,9 @@ def _train(args: argparse.Namespace) -> int:
     final = train(RunSpec(config=cfg, map=args.map, out=out, seed=args.seed, total_steps=args.steps,
                           n_envs=args.envs, resume=args.resume, progress=not args.quiet))
     print(f"model: {final}")
+    return 0
+
+
 # -- policies ---------------------------------------------------------------------
 
 

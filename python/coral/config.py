@@ -134,8 +134,8 @@ class Train:
     episode_step_limit: int
     lidar_bins: int
     stage_eval_episodes: int
-    stage_eval_seed: int
     checkpoint_every_steps: int
+    sim_threads: int
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ import bisect
 from dataclasses import dataclass
 from typing import Any
 
+from coral._sim import ConfigError
 from coral.config import N_STAGES, Config
 
 FINAL_STAGE = N_STAGES - 1
@@ -37,7 +38,7 @@ class Curriculum:
         c = cfg.curriculum
         starts = tuple(round(s * total / c.budget_steps) for s in c.stage_starts)
         if any(b <= a for a, b in zip(starts, starts[1:])):
-            raise ValueError(f"a budget of {total} steps is too small for {N_STAGES} distinct stages")
+            raise ConfigError(f"a budget of {total} steps is too small for {N_STAGES} distinct stages")
         stage2 = (starts[3] - starts[2]) if N_STAGES > 3 else 0
         return cls(starts, total, c.reward_schedule, c.distance_schedule,
                    round(cfg.reward.rules.ramp_fraction_of_stage2 * stage2), tuple(cfg.stage))

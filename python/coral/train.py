@@ -34,7 +34,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 from coral import atomic
-from coral._sim import World
+from coral._sim import ConfigError, World
 from coral.config import Config
 from coral.curriculum import Curriculum
 from coral.maps import load_world
@@ -137,22 +137,17 @@ class CoralCallback(BaseCallback):
         return np.asarray(actions, dtype=np.float32)
 
     def stage_eval(self, k: int, when: str, step: int) -> None:
-        from coral.evaluate import evaluate, sample_episode_list
+        from coral.stage_evals import record_stage_eval, stage_eval_path
 
-        path = self.run.out / "stage_evals" / f"stage{k}_{when}.jsonl"
-        if path.exists():
+        if stage_eval_path(self.run.out, k, when).exists():
             return
-        params = self.cur.stage_params[k]
-        n = self.cfg.train.stage_eval_episodes
-        seed = self.cfg.train.stage_eval_seed + 2 * k + (when == "end")
-        episodes = sample_episode_list(self.world, n, params["d_min_m"], params["d_max_m"], seed=seed)
         # The policy's observation size, and the run's step limit as timeout.
         extra = {"lidar": {"n_bins": self.cfg.train.lidar_bins}, "max_steps": self.cfg.train.episode_step_limit}
-        results = evaluate(self.policy_fn, self.world, episodes, stage=params, n_envs=min(n, 16), config=extra)
-        lines = [json.dumps({**r, "stage": k, "when": when, "global_step": step}) for r in results]
-        atomic.write_text(path, "\n".join(lines) + "\n")
-        ok = sum(r["success"] for r in results)
-        self.say(f"stage {k} {when} evaluation at step {step:,}: {ok}/{len(results)} goals")
+        n = self.cfg.train.stage_eval_episodes
+        rows = record_stage_eval(self.run.out, self.policy_fn, self.world, k, when, self.cur.stage_params[k], step,
+                                 n=n, seed=self.run.seed, config=extra, n_envs=min(n, 16))
+        ok = sum(r["success"] for r in rows)
+        self.say(f"stage {k} {when} evaluation at step {step:,}: {ok}/{len(rows)} goals")
 
     def save_checkpoint(self, step: int, reason: str, final: bool = False) -> Path:
         dest = self.run.out / ("final" if final else f"checkpoints/step_{step}")
@@ -285,7 +280,7 @@ def train(run: RunSpec) -> Path:
     total = run.total_steps or cfg.train.total_steps
     n_envs = run.n_envs or cfg.train.n_envs
     if cfg.ppo.n_steps % n_envs:
-        raise ValueError(f"--envs {n_envs} must divide the {cfg.ppo.n_steps} steps per PPO update")
+        raise ConfigError(f"--envs {n_envs} must divide the {cfg.ppo.n_steps} steps per PPO update")
     ckpt = _latest_checkpoint(out) if run.resume else None
     if run.resume and ckpt is None:
         raise FileNotFoundError(f"--resume: no checkpoint in {out}")
@@ -304,7 +299,7 @@ def train(run: RunSpec) -> Path:
     reward = StageAwareReward(cfg.reward, cur.reward_stage(start_step))
     # A resumed run draws fresh episodes: its streams start from seed + step.
     vec = CoralVecEnv(n_envs, reward_fn=reward, world=world, config=env_config(cfg, cur.sim_params(start_step)),
-                      seed=run.seed + start_step)
+                      seed=run.seed + start_step, threads=cfg.train.sim_threads)
     monitored = VecMonitor(vec)
     norm: VecNormalize | None
     if ckpt is not None and (ckpt / NORMALIZE_FILE).is_file():
