@@ -1,7 +1,8 @@
 //! coral-sim: the simulator core of coral.
 //!
 //! A pure-Rust replacement for the parts of CARLA that the CORAL study uses:
-//! a road map with a lane graph and traffic lights ([`map`]), a static scene
+//! a road map with a lane graph and traffic lights ([`map`]) loaded from
+//! OpenDRIVE files ([`xodr`]) or built in, a static scene
 //! of obstacles ([`scene`]), route planning ([`route`]) and episode sampling
 //! ([`episode`]), a vehicle model ([`vehicle`]), a polar LiDAR histogram
 //! ([`lidar`]), per-step events and termination, and batched stepping of many
@@ -18,5 +19,6 @@ pub mod map;
 pub mod quantities;
 pub mod scene;
 pub mod vehicle;
+pub mod xodr;
 
 pub use error::{Result, SimError};
