@@ -1,7 +1,8 @@
 //! coral-sim: the simulator core of coral.
 //!
 //! A pure-Rust replacement for the parts of CARLA that the CORAL study uses:
-//! a road map with a lane graph and traffic lights ([`map`]), a static scene
+//! a road map with a lane graph and traffic lights ([`map`]) loaded from
+//! OpenDRIVE files ([`xodr`]) or built in, a static scene
 //! of obstacles ([`scene`]), route planning ([`route`]) and episode sampling
 //! ([`episode`]), a vehicle model ([`vehicle`]), a polar LiDAR histogram
 //! ([`lidar`]), per-step events and termination, and batched stepping of many
@@ -27,6 +28,7 @@ pub mod termination;
 pub mod town;
 pub mod vehicle;
 pub mod world;
+pub mod xodr;
 
 #[cfg(test)]
 mod test_maps;
