@@ -346,12 +346,10 @@ def test_cli_eval_replays_a_list(tmp_path: Path, world: World) -> None:
                  "--quiet"]) == 2
 
 
-def test_cli_eval_xodr_without_loader_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    if hasattr(World, "from_xodr"):
-        pytest.skip("this build loads OpenDRIVE maps")
+def test_cli_eval_missing_xodr_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["eval", "--autopilot", "--maps", str(tmp_path / "Town05.xodr"), "--n", "2",
                  "--out", str(tmp_path / "x"), "--quiet"]) == 2
-    assert "cannot load OpenDRIVE" in capsys.readouterr().err
+    assert "Town05.xodr" in capsys.readouterr().err
 
 
 def test_cli_eval_model(tmp_path: Path, reward: Any) -> None:

@@ -1,5 +1,6 @@
 """Type stubs of the compiled simulator module (crates/coral-py)."""
 
+import os
 from typing import Any, final
 
 import numpy as np
@@ -58,8 +59,16 @@ class World:
     @staticmethod
     def town(preset: str = ..., seed: int = 0) -> World:
         """A built-in procedural town (see `town_presets()`)."""
+    @staticmethod
+    def from_xodr(path: str | os.PathLike[str], options: str = "{}") -> World:
+        """An OpenDRIVE map; `options` is JSON of the loader options (lights:
+        auto | from_file | synthesize | off, scene_seed, synthesize_scene,
+        derive_sidewalks, sample_step_m)."""
     @property
     def name(self) -> str: ...
+    @property
+    def load_time_s(self) -> float:
+        """Seconds it took to build the map and its scene."""
     def info(self) -> dict[str, Any]:
         """Lanes by type, junctions, lights, obstacles and bounds of the map."""
     def geometry(self) -> dict[str, Any]:

@@ -206,6 +206,31 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _map_info(args: argparse.Namespace) -> int:
+    from coral.maps import load_world
+
+    w = load_world(args.map)
+    info = w.info()
+    (x0, y0), (x1, y1) = info["bounds_m"]
+    print(f"map {info['name']}  ({args.map})")
+    print(f"  size            {x1 - x0:.0f} m x {y1 - y0:.0f} m")
+    print("  lanes           " + ", ".join(f"{k} {v}" for k, v in info["lanes"].items() if v))
+    print(f"  junctions       {info['junctions']}")
+    print(f"  traffic lights  {info['traffic_lights']} ({info['light_controllers']} controllers)")
+    print(f"  obstacles       {info['obstacles']}")
+    print(f"  load time       {w.load_time_s * 1000:.0f} ms")
+    return 0
+
+
+def _map_render(args: argparse.Namespace) -> int:
+    from coral.maps import load_world
+    from coral.render import render_map
+
+    render_map(load_world(args.map), Path(args.out))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="coral", description="CORAL on the coral driving simulator")
     sub = p.add_subparsers(dest="command", required=True)
@@ -229,6 +254,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a config value, e.g. --set curriculum.reward_schedule=false")
     t.add_argument("--quiet", action="store_true", help="no progress output")
     t.set_defaults(func=_train)
+
+    m = sub.add_parser("map", help="inspect a map: a built-in town or an OpenDRIVE file")
+    msub = m.add_subparsers(dest="map_command", required=True)
+    mi = msub.add_parser("info", help="roads, lanes by type, junctions, lights, size, load time")
+    mi.add_argument("map", help="built-in town (name or name:seed) or .xodr path")
+    mi.set_defaults(func=_map_info)
+    mr = msub.add_parser("render", help="top-down picture of lanes, sidewalks, marks, lights and obstacles")
+    mr.add_argument("map", help="built-in town (name or name:seed) or .xodr path")
+    mr.add_argument("out", help="output PNG")
+    mr.set_defaults(func=_map_render)
 
     e = sub.add_parser(
         "eval", help="evaluate a policy on fixed episode lists (the paper's protocol)",

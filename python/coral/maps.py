@@ -18,8 +18,5 @@ def load_world(spec: str) -> World:
             raise ConfigError(f"map {spec!r}: town seed {seed!r} is not an integer") from None
     path = Path(spec)
     if path.suffix.lower() == ".xodr":
-        loader = getattr(World, "from_xodr", None)
-        if loader is None:
-            raise ConfigError(f"map {spec!r}: this build cannot load OpenDRIVE files")
-        return loader(str(path))
+        return World.from_xodr(path)
     raise ConfigError(f"map {spec!r}: not a built-in town ({', '.join(town_presets())}) nor a .xodr file")

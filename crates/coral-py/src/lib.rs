@@ -24,6 +24,7 @@ use errors::IntoPy;
 #[pyclass(name = "World", module = "coral._sim", frozen)]
 struct PyWorld {
     inner: Arc<World>,
+    load_s: f64,
 }
 
 #[pymethods]
@@ -32,13 +33,33 @@ impl PyWorld {
     #[staticmethod]
     #[pyo3(signature = (preset = coral_sim::town::DEFAULT_PRESET.to_string(), seed = 0))]
     fn town(py: Python<'_>, preset: String, seed: u64) -> PyResult<PyWorld> {
+        let t = std::time::Instant::now();
         let w = py.detach(|| World::town(&preset, seed)).py_err()?;
-        Ok(PyWorld { inner: Arc::new(w) })
+        Ok(PyWorld { inner: Arc::new(w), load_s: t.elapsed().as_secs_f64() })
+    }
+
+    /// An OpenDRIVE (.xodr) map. `options` is JSON of the loader options
+    /// (lights: auto | from_file | synthesize | off, scene_seed,
+    /// synthesize_scene, derive_sidewalks, sample_step_m).
+    #[staticmethod]
+    #[pyo3(signature = (path, options = "{}"))]
+    fn from_xodr(py: Python<'_>, path: std::path::PathBuf, options: &str) -> PyResult<PyWorld> {
+        let opts: coral_sim::xodr::XodrOptions = serde_json::from_str(options)
+            .map_err(|e| errors::to_py(coral_sim::SimError::Json { context: "OpenDRIVE loader options".into(), source: e }))?;
+        let t = std::time::Instant::now();
+        let w = py.detach(|| World::from_xodr(&path, &opts)).py_err()?;
+        Ok(PyWorld { inner: Arc::new(w), load_s: t.elapsed().as_secs_f64() })
     }
 
     #[getter]
     fn name(&self) -> String {
         self.inner.map.name.clone()
+    }
+
+    /// Seconds it took to load and index the map.
+    #[getter]
+    fn load_time_s(&self) -> f64 {
+        self.load_s
     }
 
     /// Summary of the map: lanes by type, junctions, lights, obstacles, size.

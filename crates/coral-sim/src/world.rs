@@ -41,6 +41,12 @@ impl World {
         RoutePlanner::with_tables(&self.map, &self.planner_tables)
     }
 
+    /// An OpenDRIVE map (see [`crate::xodr`] for lights and scene synthesis).
+    pub fn from_xodr(path: &std::path::Path, opts: &crate::xodr::XodrOptions) -> Result<World> {
+        let m = crate::xodr::load_file(path, opts)?;
+        World::new(m.map, m.obstacles)
+    }
+
     /// A built-in procedural town (`preset` from [`crate::town::PRESETS`]).
     pub fn town(preset: &str, seed: u64) -> Result<World> {
         let t = crate::town::generate(preset, seed)?;

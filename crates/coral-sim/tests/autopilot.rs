@@ -11,8 +11,8 @@ use coral_sim::config::{EnvConfig, Mode};
 use coral_sim::env::EpisodeSummary;
 use coral_sim::world::World;
 
-fn drive(preset: &str, episodes: usize) -> Vec<EpisodeSummary> {
-    let w = Arc::new(World::town(preset, 0).unwrap());
+fn drive(w: World, episodes: usize) -> Vec<EpisodeSummary> {
+    let w = Arc::new(w);
     let mut c = EnvConfig { mode: Mode::Eval, ..Default::default() };
     c.stage.d_min_m = 100.0;
     c.stage.d_max_m = 150.0;
@@ -33,7 +33,7 @@ fn drive(preset: &str, episodes: usize) -> Vec<EpisodeSummary> {
 #[test]
 fn autopilot_reaches_the_goal_on_every_builtin_town() {
     for preset in coral_sim::town::PRESETS {
-        let eps = drive(preset, 200);
+        let eps = drive(World::town(preset, 0).unwrap(), 200);
         let ok = eps.iter().filter(|e| e.success).count();
         let encounters: u32 = eps.iter().map(|e| e.red_encounters).sum();
         let violations: u32 = eps.iter().map(|e| e.red_violations).sum();
@@ -44,5 +44,33 @@ fn autopilot_reaches_the_goal_on_every_builtin_town() {
         assert!(ok >= 196, "{preset}: {ok}/200 goals");
         assert_eq!(violations, 0, "{preset}: red-light violations");
         assert!(encounters > 0, "{preset}: the autopilot met no red light at all");
+    }
+}
+
+/// The shared CARLA towns, `../shared/maps/carla` beside the repository.
+fn carla_dir() -> Option<std::path::PathBuf> {
+    let d = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/maps/carla");
+    d.is_dir().then_some(d)
+}
+
+#[test]
+fn autopilot_reaches_the_goal_on_every_shared_carla_town() {
+    let Some(dir) = carla_dir() else {
+        eprintln!("SKIPPED: ../shared/maps/carla is absent");
+        return;
+    };
+    for town in ["Town01", "Town02", "Town05", "Town06", "Town07"] {
+        let path = dir.join(format!("{town}.xodr"));
+        let w = World::from_xodr(&path, &Default::default()).unwrap();
+        let eps = drive(w, 100);
+        let ok = eps.iter().filter(|e| e.success).count();
+        let encounters: u32 = eps.iter().map(|e| e.red_encounters).sum();
+        let violations: u32 = eps.iter().map(|e| e.red_violations).sum();
+        for e in eps.iter().filter(|e| !e.success || e.red_violations > 0) {
+            eprintln!("{town}: {e:?}");
+        }
+        eprintln!("{town}: {ok}/100 goals, red lights {encounters}/{violations} (E/V)");
+        assert!(ok >= 97, "{town}: {ok}/100 goals");
+        assert_eq!(violations, 0, "{town}: red-light violations");
     }
 }
