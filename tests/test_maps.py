@@ -48,3 +48,13 @@ def test_map_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["map", "render", "compact", str(png)]) == 0
     assert png.stat().st_size > 10_000
     assert main(["map", "info", str(tmp_path / "nope.xodr")]) == 2
+
+
+@needs_maps
+def test_gymnasium_make_accepts_a_map_path() -> None:
+    import gymnasium as gym
+    from conftest import ProgressReward
+
+    env = gym.make("coral/Town-v0", town=str(CARLA / "Town02.xodr"), reward_fn=ProgressReward())
+    obs, info = env.reset(seed=0)
+    assert json.loads(info["episode"])["map"] == "Town02" and obs.shape == (99,)

@@ -102,11 +102,19 @@ def action_space() -> gym.spaces.Box:
 
 
 def _world(world: World | None, town: str | None, town_seed: int) -> World:
+    """The world to run: a given one, or `town` — a built-in preset name
+    (generated from `town_seed`), ``name:seed``, or a path to a .xodr file."""
     if world is not None:
         if town is not None:
             raise TypeError("pass either world= or town=, not both")
         return world
-    return World.town(town or DEFAULT_PRESET, town_seed)
+    if town is None:
+        return World.town(DEFAULT_PRESET, town_seed)
+    if ":" in town or town.lower().endswith(".xodr"):
+        from coral.maps import load_world
+
+        return load_world(town)
+    return World.town(town, town_seed)
 
 
 def _config_json(config: Mapping[str, Any] | str | None) -> str:

@@ -26,8 +26,8 @@ class CoralVecEnv(VecEnv):
     invasions, red-light encounters and violations, ...).
 
     :param world: a :class:`coral.World` (built-in town or loaded map); or
-    :param town: the name of a built-in town preset (default
-        ``coral.DEFAULT_PRESET``) generated from ``town_seed``.
+    :param town: a built-in town preset (default ``coral.DEFAULT_PRESET``)
+        generated from ``town_seed``, or a path to an OpenDRIVE .xodr file.
     :param reward_fn: turns per-step quantities into rewards (:class:`RewardFn`).
     :param config: environment config (dict or JSON; unknown keys rejected),
         see ``coral.default_config()``.
