@@ -3,7 +3,8 @@
 Times `BatchEnv.step` (the compiled module alone) and `CoralVecEnv.step`
 (the stable-baselines3 VecEnv: action checks, reward callable, observation
 copy, infos) on the default town with the autopilot driving; the autopilot's
-actions are computed outside the timed region.
+actions are computed outside the timed region. The last column is the time
+`CoralVecEnv.step` spends outside its Rust call, measured in the same loop.
 
 Run: .venv/bin/python benchmarks/python_overhead.py
 """
@@ -38,16 +39,35 @@ def time_raw(world: World, n: int, steps: int) -> float:
     return total / steps
 
 
-def time_vec(world: World, n: int, steps: int) -> float:
+class _TimedSim:
+    """Delegates to the BatchEnv and accumulates the time of its step."""
+
+    def __init__(self, sim: BatchEnv) -> None:
+        self.sim = sim
+        self.step_s = 0.0
+
+    def step(self, actions: np.ndarray) -> None:
+        t = time.perf_counter()
+        self.sim.step(actions)
+        self.step_s += time.perf_counter() - t
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.sim, name)
+
+
+def time_vec(world: World, n: int, steps: int) -> tuple[float, float]:
+    """(mean CoralVecEnv.step time, mean time of that spent outside Rust)."""
     env = CoralVecEnv(n, reward_fn=progress_reward, world=world, seed=1)  # type: ignore[arg-type]
     env.reset()
+    timed = _TimedSim(env.sim)
+    env.sim = timed  # type: ignore[assignment]
     total = 0.0
     for _ in range(steps):
         a = env.autopilot_actions()
         t = time.perf_counter()
         env.step(a)
         total += time.perf_counter() - t
-    return total / steps
+    return total / steps, (total - timed.step_s) / steps
 
 
 def main() -> None:
@@ -56,13 +76,14 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
     world = World.town(DEFAULT_PRESET, 0)
-    print("| N | raw BatchEnv.step | CoralVecEnv.step | overhead |")
-    print("|---|---|---|---|")
+    print("| N | raw BatchEnv.step | CoralVecEnv.step | end to end | Python code in VecEnv.step |")
+    print("|---|---|---|---|---|")
     for n in (16, 64, 256):
         raw = min(time_raw(world, n, args.steps) for _ in range(args.repeats))
-        vec = min(time_vec(world, n, args.steps) for _ in range(args.repeats))
+        vec, py = min((time_vec(world, n, args.steps) for _ in range(args.repeats)), key=lambda x: x[0])
         print(f"| {n} | {raw * 1e6:.0f} µs ({n / raw / 1e3:.0f}k steps/s) | {vec * 1e6:.0f} µs "
-              f"({n / vec / 1e3:.0f}k steps/s) | {100 * (vec - raw) / raw:+.1f} % |")
+              f"({n / vec / 1e3:.0f}k steps/s) | {100 * (vec - raw) / raw:+.1f} % | "
+              f"{py * 1e6:.0f} µs ({100 * py / raw:.1f} % of the raw step) |")
 
 
 if __name__ == "__main__":
