@@ -159,29 +159,29 @@ struct PyBatchEnv {
     autopilot: Py<PyArray2<f32>>,
 }
 
+/// Copies `src` into a NumPy array allocated by the binding (contiguous).
+fn copy_into<T: numpy::Element + Copy, D: numpy::ndarray::Dimension>(
+    py: Python<'_>,
+    dst: &Py<numpy::PyArray<T, D>>,
+    src: &[T],
+) -> PyResult<()> {
+    let b = dst.bind(py);
+    let mut w = b.readwrite();
+    w.as_slice_mut().map_err(|e| errors::InputError::new_err(e.to_string()))?.copy_from_slice(src);
+    Ok(())
+}
+
 impl PyBatchEnv {
     /// Copies the core buffers into the NumPy arrays (one memcpy each).
     fn publish(&self, py: Python<'_>) -> PyResult<()> {
-        let copy2 = |dst: &Py<PyArray2<f32>>, src: &[f32]| -> PyResult<()> {
-            let b = dst.bind(py);
-            let mut w = b.readwrite();
-            w.as_slice_mut().map_err(|e| errors::InputError::new_err(e.to_string()))?.copy_from_slice(src);
-            Ok(())
-        };
-        copy2(&self.obs, self.inner.obs())?;
+        copy_into(py, &self.obs, self.inner.obs())?;
         // Terminal observations only change where an episode ended.
         if self.inner.done().iter().any(|&d| d != 0) {
-            copy2(&self.terminal_obs, self.inner.terminal_obs())?;
+            copy_into(py, &self.terminal_obs, self.inner.terminal_obs())?;
         }
-        copy2(&self.quantities, self.inner.quantities())?;
-        let copy1 = |dst: &Py<PyArray1<u8>>, src: &[u8]| -> PyResult<()> {
-            let b = dst.bind(py);
-            let mut w = b.readwrite();
-            w.as_slice_mut().map_err(|e| errors::InputError::new_err(e.to_string()))?.copy_from_slice(src);
-            Ok(())
-        };
-        copy1(&self.done, self.inner.done())?;
-        copy1(&self.reasons, self.inner.reasons())?;
+        copy_into(py, &self.quantities, self.inner.quantities())?;
+        copy_into(py, &self.done, self.inner.done())?;
+        copy_into(py, &self.reasons, self.inner.reasons())?;
         Ok(())
     }
 }
