@@ -70,6 +70,21 @@ def time_vec(world: World, n: int, steps: int) -> tuple[float, float]:
     return total / steps, (total - timed.step_s) / steps
 
 
+def time_raw_with_gap(world: World, n: int, steps: int, threads: int, gap_us: float) -> float:
+    """Raw step time when `gap_us` of busy Python work precedes each call."""
+    env = BatchEnv(world, n, seed=1, threads=threads)
+    total = 0.0
+    for _ in range(steps):
+        a = env.autopilot_actions().copy()
+        end = time.perf_counter() + gap_us * 1e-6
+        while time.perf_counter() < end:
+            pass
+        t = time.perf_counter()
+        env.step(a)
+        total += time.perf_counter() - t
+    return total / steps
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=2000)
@@ -84,6 +99,13 @@ def main() -> None:
         print(f"| {n} | {raw * 1e6:.0f} µs ({n / raw / 1e3:.0f}k steps/s) | {vec * 1e6:.0f} µs "
               f"({n / vec / 1e3:.0f}k steps/s) | {100 * (vec - raw) / raw:+.1f} % | "
               f"{py * 1e6:.0f} µs ({100 * py / raw:.1f} % of the raw step) |")
+    print()
+    print("Raw step at N = 64 after a gap of busy Python work (threads: 0 = rayon pool on all cores):")
+    print("| threads | no gap | 30 µs gap | 100 µs gap |")
+    print("|---|---|---|---|")
+    for threads in (0, 1):
+        t = [time_raw_with_gap(world, 64, args.steps, threads, g) for g in (0, 30, 100)]
+        print(f"| {threads} | " + " | ".join(f"{x * 1e6:.0f} µs" for x in t) + " |")
 
 
 if __name__ == "__main__":
