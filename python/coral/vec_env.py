@@ -60,6 +60,13 @@ class CoralVecEnv(VecEnv):
         self.render_mode = None
         self._base_seed = seed
         self._actions = np.zeros((n_envs, 3), dtype=np.float32)
+        # The binding's per-step arrays are allocated once and overwritten in
+        # place, so one reference to each serves every step.
+        self._obs = self.sim.obs()
+        self._terminal = self.sim.terminal_obs()
+        self._quantities = self.sim.quantities()
+        self._done = self.sim.done()
+        self._reasons = self.sim.reasons()
         super().__init__(n_envs, self.layout.space(), action_space())
         self.reward_fn.reset(n_envs)
 
@@ -73,7 +80,7 @@ class CoralVecEnv(VecEnv):
         self.reward_fn.reset(self.num_envs)
         self._reset_seeds()
         self._reset_options()
-        return self.sim.obs().copy()
+        return self._obs.copy()
 
     def step_async(self, actions: np.ndarray) -> None:
         a = np.asarray(actions)
@@ -86,23 +93,21 @@ class CoralVecEnv(VecEnv):
     def step_wait(self) -> VecEnvStepReturn:
         sim = self.sim
         sim.step(self._actions)
-        done = sim.done()
-        rewards = np.asarray(self.reward_fn(sim.quantities(), done, sim.reasons()), dtype=np.float32)
-        obs = sim.obs().copy()
-        dones = done.astype(bool)
+        done = self._done
+        rewards = np.asarray(self.reward_fn(self._quantities, done, self._reasons), dtype=np.float32)
+        obs = self._obs.copy()
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         if done.any():
-            terminal = sim.terminal_obs()
             summaries = sim.summaries()
             terms = getattr(self.reward_fn, "finished_terms", None)
             for i in np.flatnonzero(done):
                 info = infos[i]
-                info["terminal_observation"] = terminal[i].copy()
+                info["terminal_observation"] = self._terminal[i].copy()
                 info["TimeLimit.truncated"] = bool(done[i] == TRUNCATED)
                 info["episode_summary"] = summaries[i]
                 if terms is not None and int(i) in terms:
                     info["reward_terms"] = terms.pop(int(i))
-        return obs, rewards, dones, infos
+        return obs, rewards, done.astype(bool), infos
 
     def close(self) -> None:
         pass
@@ -146,7 +151,7 @@ class CoralVecEnv(VecEnv):
 
     def quantities(self) -> npt.NDArray[np.float32]:
         """The last step's raw quantities, ``(n_envs, N_QUANTITIES)``."""
-        return self.sim.quantities()
+        return self._quantities
 
     def autopilot_actions(self) -> npt.NDArray[np.float32]:
         """The reference autopilot's actions for the current state."""
