@@ -33,21 +33,7 @@ impl Default for NetOpts {
 }
 
 fn lane_spec(road_id: i64, source_lane: i32, kind: LaneType, centerline: Vec<Vec2>, width: f64) -> LaneSpec {
-    LaneSpec {
-        road_id,
-        source_lane,
-        kind,
-        widths: vec![width; centerline.len()],
-        centerline,
-        left_mark: MarkType::None,
-        right_mark: MarkType::None,
-        junction: None,
-        successors: vec![],
-        left: None,
-        right: None,
-        opposite: None,
-        speed_limit_mps: 13.9,
-    }
+    LaneSpec::plain(road_id, source_lane, kind, centerline, width, 13.9)
 }
 
 /// A road at a node: (direction away from the node, incoming lanes, outgoing lanes).

@@ -35,6 +35,35 @@ pub struct LaneSpec {
     pub speed_limit_mps: f64,
 }
 
+impl LaneSpec {
+    /// A lane of constant width with no marks and no links: the starting
+    /// point map sources fill in.
+    pub fn plain(
+        road_id: i64,
+        source_lane: i32,
+        kind: LaneType,
+        centerline: Vec<Vec2>,
+        width_m: f64,
+        speed_limit_mps: f64,
+    ) -> LaneSpec {
+        LaneSpec {
+            road_id,
+            source_lane,
+            kind,
+            widths: vec![width_m; centerline.len()],
+            centerline,
+            left_mark: MarkType::None,
+            right_mark: MarkType::None,
+            junction: None,
+            successors: Vec::new(),
+            left: None,
+            right: None,
+            opposite: None,
+            speed_limit_mps,
+        }
+    }
+}
+
 /// A junction's area: a convex outline of its drivable surface.
 #[derive(Debug, Clone)]
 pub struct Junction {

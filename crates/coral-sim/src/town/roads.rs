@@ -173,20 +173,8 @@ fn add_road(spec: &mut MapSpec, road_id: i64, st: &Street, reference: Polyline) 
     let base = spec.lanes.len() as LaneId;
     let fwd: Vec<LaneId> = (0..n).map(|k| base + k as LaneId).collect();
     let bwd: Vec<LaneId> = (0..n).map(|k| base + (n + k) as LaneId).collect();
-    let lane = |kind, source_lane, line: Polyline, width: f64| LaneSpec {
-        road_id,
-        source_lane,
-        kind,
-        widths: vec![width; line.points().len()],
-        centerline: line.points().to_vec(),
-        left_mark: MarkType::None,
-        right_mark: MarkType::None,
-        junction: None,
-        successors: Vec::new(),
-        left: None,
-        right: None,
-        opposite: None,
-        speed_limit_mps: st.speed_mps,
+    let lane = |kind, source_lane, line: Polyline, width: f64| {
+        LaneSpec::plain(road_id, source_lane, kind, line.points().to_vec(), width, st.speed_mps)
     };
     for forward in [true, false] {
         let (own, other) = if forward { (&fwd, &bwd) } else { (&bwd, &fwd) };

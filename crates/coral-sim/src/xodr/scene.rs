@@ -41,7 +41,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::lanes::{world, LaneGraph, LaneMeta};
 use crate::geom::{left_normal, Polyline, Vec2};
-use crate::map::{LaneSpec, LaneType, Map, MarkType, Surface};
+use crate::map::{LaneSpec, LaneType, Map, Surface};
 use crate::scene::{Obstacle, ObstacleClass, ObstacleShape};
 
 pub const SIDEWALK_WIDTH_M: f64 = 2.0;
@@ -123,23 +123,9 @@ pub(crate) fn derive_sidewalks(g: &LaneGraph, lanes: &[LaneSpec], prelim: &Map) 
                         if side > 0.0 {
                             pts.reverse();
                         }
-                        let n = pts.len();
+                        let source_lane = if side > 0.0 { outer_id + 1 } else { -(outer_id + 1) };
                         out.push((
-                            LaneSpec {
-                                road_id,
-                                source_lane: if side > 0.0 { outer_id + 1 } else { -(outer_id + 1) },
-                                kind: LaneType::Sidewalk,
-                                centerline: pts,
-                                widths: vec![SIDEWALK_WIDTH_M; n],
-                                left_mark: MarkType::None,
-                                right_mark: MarkType::None,
-                                junction: None,
-                                successors: Vec::new(),
-                                left: None,
-                                right: None,
-                                opposite: None,
-                                speed_limit_mps: speed,
-                            },
+                            LaneSpec::plain(road_id, source_lane, LaneType::Sidewalk, pts, SIDEWALK_WIDTH_M, speed),
                             LaneMeta {
                                 road: ri as u32,
                                 forward: side < 0.0,
