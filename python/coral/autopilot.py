@@ -4,7 +4,6 @@ its episodes: the simulator's sanity check and the README's demo."""
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -12,6 +11,7 @@ from typing import Any, Callable
 from coral._sim import BatchEnv, World
 from coral.evaluate import eval_config
 from coral.metrics import summarize
+from coral.progress import Progress
 
 def __getattr__(name: str) -> Any:
     """``STAGE4_EVAL``: the paper's Stage-4 mission (100-150 m) under its
@@ -63,22 +63,6 @@ def drive(
     return tally
 
 
-class Progress:
-    """Progress on stderr: a live counter on a terminal, every 10 % otherwise."""
-
-    def __init__(self, label: str = "episodes") -> None:
-        self.label = label
-        self.decile = -1
-
-    def __call__(self, done: int, total: int) -> None:
-        if sys.stderr.isatty():
-            sys.stderr.write(f"\r  {self.label} {done}/{total}" + ("\n" if done >= total else ""))
-        elif done * 10 // max(total, 1) > self.decile:
-            self.decile = done * 10 // max(total, 1)
-            sys.stderr.write(f"  {self.label} {done}/{total}\n")
-        sys.stderr.flush()
-
-
 def demo(preset: str, town_seed: int, episodes: int, n_envs: int, seed: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     world = World.town(preset, town_seed)
@@ -86,7 +70,7 @@ def demo(preset: str, town_seed: int, episodes: int, n_envs: int, seed: int) -> 
     print(f"town {info['name']}: {info['lanes']['driving']} driving lanes, {info['junctions']} junctions, "
           f"{info['traffic_lights']} traffic lights, {info['obstacles']} obstacles")
     print(f"reference autopilot, {episodes} Stage-4 episodes (100-150 m), {n_envs} envs")
-    tally = drive(world, episodes, n_envs=n_envs, seed=seed, progress=Progress())
+    tally = drive(world, episodes, n_envs=n_envs, seed=seed, progress=Progress("autopilot", quiet=False))
     table = tally.table()
     for k, v in table.items():
         if k == "ended":

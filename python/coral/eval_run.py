@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ from coral.env import REASONS
 from coral.evaluate import Policy, episode_info, evaluate, load_episode_list, save_episode_list, sample_episode_list
 from coral.maps import load_world
 from coral.metrics import COLUMNS, summarize
+from coral.progress import Progress
 from coral.tables import Column, Table
 
 EVAL_FILE = "eval.json"
@@ -127,31 +127,6 @@ class EvalRequest:
     quiet: bool = False
 
 
-class _Printer:
-    """Progress lines on stderr: a live counter on a terminal, every 10 %
-    otherwise."""
-
-    def __init__(self, label: str, quiet: bool) -> None:
-        self.label, self.quiet = label, quiet
-        self.decile = -1
-        self.clock = time.perf_counter()
-
-    def __call__(self, done: int, total: int) -> None:
-        if self.quiet:
-            return
-        t = time.perf_counter() - self.clock
-        if sys.stderr.isatty():
-            sys.stderr.write(f"\r  {self.label}: {done}/{total} episodes, {t:.1f} s" + ("\n" if done >= total else ""))
-        elif done * 10 // max(total, 1) > self.decile:
-            self.decile = done * 10 // max(total, 1)
-            sys.stderr.write(f"  {self.label}: {done}/{total} episodes, {t:.1f} s\n")
-        sys.stderr.flush()
-
-    def say(self, text: str) -> None:
-        if not self.quiet:
-            print(text, file=sys.stderr, flush=True)
-
-
 def _settings(req: EvalRequest) -> dict[str, Any]:
     return {
         "format": 1,
@@ -217,7 +192,7 @@ def _load_results(path: Path, episodes: Sequence[str]) -> dict[int, dict[str, An
     return done
 
 
-def eval_map(req: EvalRequest, spec: str, say: _Printer) -> dict[str, Any]:
+def eval_map(req: EvalRequest, spec: str, say: Progress) -> dict[str, Any]:
     """Evaluates one map into ``req.out/<label>/``; returns its summary entry."""
     label = map_label(spec)
     mapdir = req.out / label
@@ -234,7 +209,7 @@ def eval_map(req: EvalRequest, spec: str, say: _Printer) -> dict[str, Any]:
     if req.redo or not ep_path.is_file():
         save_episode_list(ep_path, episodes)
     missing = [i for i in range(len(episodes)) if i not in finished]
-    printer = _Printer(label, req.quiet)
+    printer = Progress(label, req.quiet)
     if missing:
         say.say(f"{label}: {world.name}, {len(missing)} of {len(episodes)} episodes to play"
                 + (f" ({len(finished)} already done)" if finished else ""))
@@ -287,7 +262,7 @@ def run_eval(req: EvalRequest) -> dict[str, Any]:
     write_json(req.out / EVAL_FILE, settings)
     if req.run_json is not None:
         write_bytes(req.out / RUN_FILE, req.run_json.read_bytes())
-    say = _Printer("", req.quiet)
+    say = Progress("", req.quiet)
     entries = [eval_map(req, spec, say) for spec in req.maps]
     summary = {**settings, "maps": entries}
     write_json(req.out / SUMMARY_FILE, summary)
