@@ -67,10 +67,11 @@ pub struct Env {
     episode: Option<EpisodeSpec>,
     stops: Vec<RouteStop>,
     hits: Vec<LaneHit>,
-    // Route tracking: the last projection of the vehicle on the route.
+    // Route tracking: the last projection of the vehicle on the route (its
+    // segment is the next search hint) and what the step derived from it.
     proj: Projection,
-    route_seg: usize,
-    s_m: f64,
+    heading_error_rad: f64,
+    curvature: f64,
     remaining_m: f64,
     next_stop: usize,
     // Lane tracking for invasions and the opposite lane.
@@ -109,8 +110,8 @@ impl Env {
             stops: Vec::with_capacity(16),
             hits: Vec::with_capacity(16),
             proj: Projection { s: 0.0, t: 0.0, segment: 0, dist2: 0.0 },
-            route_seg: 0,
-            s_m: 0.0,
+            heading_error_rad: 0.0,
+            curvature: 0.0,
             remaining_m: 0.0,
             next_stop: 0,
             lane: None,
@@ -186,14 +187,13 @@ impl Env {
             }
         }
         self.vehicle.reset(Vec2::new(episode.start.x, episode.start.y), episode.start.yaw_rad, 0.0)?;
-        self.route_seg = 0;
-        let p = self.vehicle.state().position;
-        let proj = episode.route.track(&p, 0);
+        let st = *self.vehicle.state();
+        let proj = episode.route.track(&st.position, 0);
         self.proj = proj;
-        self.route_seg = proj.segment;
-        self.s_m = proj.s;
+        self.heading_error_rad = wrap_angle(st.yaw_rad - episode.route.heading_at(proj.s));
+        self.curvature = episode.route.curvature_at(proj.s);
         self.remaining_m = episode.route.length_m() - proj.s;
-        self.next_stop = self.stops.partition_point(|s| s.distance_m <= self.s_m);
+        self.next_stop = self.stops.partition_point(|s| s.distance_m <= self.proj.s);
         self.lane = Some(episode.start_lane);
         self.sidewalk_steps = 0;
         self.off_road_steps = 0;
@@ -222,7 +222,7 @@ impl Env {
         let light = &self.world.map.lights()[stop.light as usize];
         let ctrl = &self.world.map.controllers()[light.controller as usize];
         let t = self.time_s + ep.light_offsets_s[light.controller as usize];
-        Some((ctrl.state(light.group, t), stop.distance_m - self.s_m, stop))
+        Some((ctrl.state(light.group, t), stop.distance_m - self.proj.s, stop))
     }
 
     /// Advances one step with `action`; writes the new observation and the
@@ -245,18 +245,17 @@ impl Env {
         let route = &ep.route;
 
         // Route progress.
-        let prev_s = self.s_m;
-        let proj = route.track(&p, self.route_seg);
+        let prev_s = self.proj.s;
+        let proj = route.track(&p, self.proj.segment);
         self.proj = proj;
-        self.route_seg = proj.segment;
-        self.s_m = proj.s;
         let remaining = (route.length_m() - proj.s).max(0.0);
         let progress = self.remaining_m - remaining;
         self.remaining_m = remaining;
         let e_lat = proj.t;
-        let route_heading = route.heading_at(proj.s);
-        let heading_error = wrap_angle(st.yaw_rad - route_heading);
+        let heading_error = wrap_angle(st.yaw_rad - route.heading_at(proj.s));
         let curvature = route.curvature_at(proj.s);
+        self.heading_error_rad = heading_error;
+        self.curvature = curvature;
         let wps = &route.waypoints;
         let seg_wp = &wps[proj.segment.min(wps.len() - 1)];
         let route_lane = map.lane(seg_wp.lane);
@@ -345,7 +344,7 @@ impl Env {
         let mut stop_distance = -1.0;
         let mut in_stop_zone = false;
         while let Some(stop) = self.stops.get(self.next_stop).copied() {
-            if !(prev_s < stop.distance_m && self.s_m >= stop.distance_m) {
+            if !(prev_s < stop.distance_m && self.proj.s >= stop.distance_m) {
                 break;
             }
             // Crossed this stop line during the step: judge by the state now.
@@ -501,7 +500,7 @@ impl Env {
         obs[off::THROTTLE] = st.applied.throttle;
         obs[off::BRAKE] = st.applied.brake;
 
-        let first = route.next_waypoint(self.s_m);
+        let first = route.next_waypoint(self.proj.s);
         for k in 0..N_WAYPOINTS {
             let w = &wps[(first + k).min(wps.len() - 1)];
             let l = to_local(&Vec2::new(w.x, w.y), &p, st.yaw_rad);
@@ -515,9 +514,8 @@ impl Env {
         obs[off::GOAL_X] = clip(g.x / scale::GOAL_M, -2.0, 2.0);
         obs[off::GOAL_Y] = clip(g.y / scale::GOAL_M, -2.0, 2.0);
         obs[off::GOAL_DIST] = clip(self.remaining_m / scale::GOAL_M, 0.0, 2.0);
-        let he = wrap_angle(st.yaw_rad - route.heading_at(proj.s));
-        obs[off::ALIGN] = he.cos() as f32;
-        obs[off::CURV] = clip(route.curvature_at(proj.s) * scale::CURVATURE_M, -1.0, 1.0);
+        obs[off::ALIGN] = self.heading_error_rad.cos() as f32;
+        obs[off::CURV] = clip(self.curvature * scale::CURVATURE_M, -1.0, 1.0);
 
         let (mut red, mut yellow, mut green, mut dist, mut zone) = (0.0, 0.0, 0.0, 1.0, 0.0);
         if let Some((state, d_stop, stop)) = self.light_ahead() {
@@ -573,7 +571,7 @@ impl Env {
         Some(crate::agents::AutopilotView {
             route: &ep.route,
             map: &self.world.map,
-            s_m: self.s_m,
+            s_m: self.proj.s,
             vehicle: &self.vehicle,
             light,
         })
