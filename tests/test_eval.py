@@ -62,7 +62,8 @@ def test_summarize_known_answers() -> None:
     assert m["route_completion_pct"] == pytest.approx(100 * (0.98 + 0.5 + 0.1 + 0.0) / 4)
     assert (m["stuck"], m["timeout"]) == (1, 1)
     assert m["ended"] == {"goal": 1, "collision": 1, "sidewalk": 0, "off_road": 0, "off_route": 0,
-                          "opposite_lane": 0, "stuck": 1, "timeout": 1, "lane_departure": 0, "overspeed": 0}
+                          "opposite_lane": 0, "stuck": 1, "timeout": 1, "lane_departure": 0, "overspeed": 0,
+                          "red_light": 0}
 
 
 def test_summarize_zero_episodes() -> None:

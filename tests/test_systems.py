@@ -191,3 +191,54 @@ def test_baseline_needs_a_vae_of_its_latent_size(tmp_path: Path) -> None:
         train(RunSpec(config=CFG, map="compact", out=tmp_path / "a", system="e2e_ppo", progress=False))
     with pytest.raises(Exception, match="system 'bogus'"):
         train(RunSpec(config=CFG, map="compact", out=tmp_path / "b", system="bogus", progress=False))
+
+
+def _drive_through_reds(world: World, stage: dict, n: int = 16, steps: int = 1500) -> tuple[int, list[str]]:
+    """The autopilot's steering at a cruise throttle and no brake, so the
+    cars run the reds they meet: (red lights run, names of the reasons
+    episodes ended with)."""
+    from coral.env import REASONS
+
+    sim = BatchEnv(world, n, json.dumps(env_config(CFG, stage)), seed=5, threads=1)
+    runs, ended = 0, []
+    for _ in range(steps):
+        act = np.array(sim.autopilot_actions(), dtype=np.float32)
+        speed = sim.quantities()[:, QUANTITY["speed"]]
+        act[:, 1] = np.where(speed < 6.0, 0.6, 0.0)
+        act[:, 2] = 0.0
+        sim.step(act)
+        runs += int(np.count_nonzero(sim.quantities()[:, QUANTITY["red_violation"]] > 0.5))
+        ended += [REASONS[int(r)] for r in sim.reasons()[sim.done() > 0]]
+    return runs, ended
+
+
+def test_red_light_end_is_off_in_the_paper_config_and_ends_training_episodes_from_stage_2_when_on() -> None:
+    from coral.curriculum import Curriculum
+
+    assert CFG.train.red_light_end is False
+    tuned = load_config(ROOT / "configs" / "coral-redlight.toml")
+    assert tuned.train.red_light_end is True
+    paper = Curriculum.from_config(tuned)
+    assert all("red_lights" not in p["tolerances"] for p in paper.stage_params), "off unless asked for"
+    cur = Curriculum.from_config(tuned, red_light_end=True)
+    # From the first stage whose rule-compliance weight is positive.
+    assert [tuned.reward.weights[k][4] > 0 for k in range(5)] == [False, False, True, True, True]
+    assert [p["tolerances"].get("red_lights") for p in cur.stage_params] == [None, None, 1, 1, 1]
+    assert [{**p, "tolerances": {k: v for k, v in p["tolerances"].items() if k != "red_lights"}}
+            for p in cur.stage_params] == list(tuned.stage), "nothing else changes"
+    # In the simulator: the first red light run ends the episode as red_light
+    # with the stage table that has it, and not without it.
+    town = World.town("grid", 0)
+    runs, ended = _drive_through_reds(town, cur.stage_params[4])
+    assert runs > 0 and ended.count("red_light") == runs
+    runs, ended = _drive_through_reds(town, paper.stage_params[4])
+    assert runs > 0 and "red_light" not in ended
+    # The reward of that end is reward.terminal.red_light (R_crash's value).
+    from coral.env import REASONS
+    from coral.reward import StageAwareReward
+
+    code = next(c for c, name in REASONS.items() if name == "red_light")
+    r = StageAwareReward(tuned.reward, stage=4)
+    assert r.terminal(np.zeros((1, len(QUANTITY)), np.float32), np.array([code], np.uint8))[0] == -60.0
+    with pytest.raises(ConfigError, match="train.red_light_end"):
+        load_config(overrides={"train.red_light_end": 1})

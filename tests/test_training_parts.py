@@ -158,6 +158,32 @@ def test_safety_target_speed() -> None:
     assert math.isclose(r.last_terms["safety"][0], 0.8 * (base + over), rel_tol=1e-5)
 
 
+def test_red_stop_target_speed_is_off_in_the_paper_config_and_brakes_to_the_line_when_on() -> None:
+    assert CFG.reward.safety.red_stop_decel_mps2 == 0.0
+    # In the stop zone of a red light, 4 m and 0 m from the line.
+    q = rows(3, speed=6.0, in_stop_zone=1.0)
+    q[:, QUANTITY["stop_line_distance"]] = [4.0, 0.0, 0.0]
+    q[2, QUANTITY["speed"]] = 0.0
+    paper = StageAwareReward(CFG.reward, stage=4)
+    assert np.allclose(paper.target_speed(q), 6.5), "the paper's target ignores the light"
+    tuned = load_config(overrides={"reward.safety.red_stop_decel_mps2": 3.0})
+    r = StageAwareReward(tuned.reward, stage=4)
+    vt = r.target_speed(q)
+    assert np.allclose(vt, [math.sqrt(2 * 3.0 * 4.0), 0.0, 0.0])
+    r.reset(3)
+    call(r, q)
+    # 1 - |v - vt| / max(vt, v_min), overspeed against the same floor; weight 0.9.
+    base = np.array([1 - abs(6.0 - vt[0]) / max(vt[0], 2.5), 1 - 6.0 / 2.5, 1.0])
+    over = -0.5 * np.clip((np.array([6.0, 6.0, 0.0]) - 1.25 * vt) / np.maximum(vt, 2.5), 0, 1)
+    assert np.allclose(r.last_terms["safety"], 0.9 * (base + over), rtol=1e-5)
+    assert r.last_terms["safety"][2] == pytest.approx(0.9), "standing at the line scores like cruising on target"
+    # Outside a red light's stop zone nothing changes.
+    q[:, QUANTITY["in_stop_zone"]] = 0.0
+    assert np.allclose(r.target_speed(q), 6.5)
+    with pytest.raises(coral.ConfigError, match="red_stop_decel_mps2"):
+        load_config(overrides={"reward.safety.red_stop_decel_mps2": -1.0})
+
+
 def test_smoothness_terms() -> None:
     r = StageAwareReward(CFG.reward, stage=1)
     r.reset(1)
@@ -247,17 +273,33 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-@pytest.mark.parametrize("name, key", [
-    ("coral-overspeed.toml", "reward.safety.overspeed_weight"),
-    ("coral-speedlimit.toml", "train.overspeed_end_mps"),
-    ("coral-governor.toml", "train.speed_governor_mps"),
-])
-def test_each_tuned_config_differs_from_the_paper_config_in_its_one_key(name: str, key: str) -> None:
+#: Each tuned config, the config it names as its base, and the one key it changes.
+TUNED = [
+    ("coral-overspeed.toml", "coral.toml", "reward.safety.overspeed_weight"),
+    ("coral-speedlimit.toml", "coral.toml", "train.overspeed_end_mps"),
+    ("coral-governor.toml", "coral.toml", "train.speed_governor_mps"),
+    ("coral-redlight.toml", "coral.toml", "train.red_light_end"),
+    ("coral-governor-redlight.toml", "coral-governor.toml", "train.red_light_end"),
+    ("coral-redstop.toml", "coral.toml", "reward.safety.red_stop_decel_mps2"),
+    ("coral-governor-redstop.toml", "coral-governor.toml", "reward.safety.red_stop_decel_mps2"),
+]
+
+
+@pytest.mark.parametrize("name, base, key", TUNED)
+def test_each_tuned_config_differs_from_its_base_config_in_its_one_key(name: str, base: str, key: str) -> None:
     from coral.config import DEFAULT_CONFIG, as_dict
 
-    paper = _flat(as_dict(CFG))
+    was = _flat(as_dict(load_config(DEFAULT_CONFIG.parent / base)))
     tuned = _flat(as_dict(load_config(DEFAULT_CONFIG.parent / name)))
-    assert [k for k in paper if paper[k] != tuned[k] and k != "source"] == [key]
+    assert [k for k in was if was[k] != tuned[k] and k != "source"] == [key]
+
+
+def test_every_tuned_config_is_tested_against_its_base() -> None:
+    from coral.config import DEFAULT_CONFIG
+
+    assert {p.name for p in DEFAULT_CONFIG.parent.glob("coral-*.toml")} == {name for name, _, _ in TUNED}
+    for name, base, _ in TUNED:
+        assert f'base = "{base}"' in (DEFAULT_CONFIG.parent / name).read_text(), name
 
 
 def test_a_config_with_a_base_states_only_its_change(tmp_path) -> None:

@@ -88,6 +88,10 @@ class Safety:
     overspeed_weight: float
     steer_speed_threshold_mps: float
     steer_speed_weight: float
+    #: Braking profile towards a red light's stop line (m/s^2; 0 = none, the
+    #: paper): inside the stop zone the target speed is at most
+    #: sqrt(2 a d) at d metres from the line.
+    red_stop_decel_mps2: float
 
 
 @dataclass(frozen=True)
@@ -118,6 +122,8 @@ class Terminal:
     timeout: float
     #: On the speed-limit episode end (``train.overspeed_end_mps``), when on.
     overspeed: float
+    #: On the red-light episode end (``train.red_light_end``), when on.
+    red_light: float
 
 
 @dataclass(frozen=True)
@@ -146,6 +152,9 @@ class Train:
     #: CORAL's vehicle cannot exceed this speed (m/s; 0 = the simulator's
     #: vehicle as it is, the paper).
     speed_governor_mps: float
+    #: CORAL's training episodes end on a red light run, from the first stage
+    #: whose rule-compliance weight is positive (false = never, the paper).
+    red_light_end: bool
 
 
 @dataclass(frozen=True)
@@ -285,6 +294,9 @@ def _validate(c: Config, src: str) -> None:
         raise bad("reward.route.beta", c.reward.route.beta, "need 4 values")
     if c.reward.safety.v_min_mps <= 0 or min(c.reward.safety.v_base_mps) < c.reward.safety.v_min_mps:
         raise bad("reward.safety.v_base_mps", c.reward.safety.v_base_mps, "need v_base >= v_min > 0")
+    a = c.reward.safety.red_stop_decel_mps2
+    if not (math.isfinite(a) and a >= 0):
+        raise bad("reward.safety.red_stop_decel_mps2", a, "must be >= 0 (0 = off)")
     if c.reward.mission.progress_norm_m <= 0:
         raise bad("reward.mission.progress_norm_m", c.reward.mission.progress_norm_m, "must be > 0")
     t = c.train

@@ -33,15 +33,22 @@ class Curriculum:
     stage_params: tuple[dict[str, Any], ...]
 
     @classmethod
-    def from_config(cls, cfg: Config, total_steps: int | None = None) -> Curriculum:
+    def from_config(cls, cfg: Config, total_steps: int | None = None, *, red_light_end: bool = False) -> Curriculum:
+        """``red_light_end``: the stage tables whose rule-compliance weight
+        is positive also end a training episode on the first red light run
+        (the simulator's ``tolerances.red_lights``)."""
         total = total_steps if total_steps is not None else cfg.train.total_steps
         c = cfg.curriculum
         starts = tuple(round(s * total / c.budget_steps) for s in c.stage_starts)
         if any(b <= a for a, b in zip(starts, starts[1:])):
             raise ConfigError(f"a budget of {total} steps is too small for {N_STAGES} distinct stages")
         stage2 = (starts[3] - starts[2]) if N_STAGES > 3 else 0
+        stages = tuple(cfg.stage)
+        if red_light_end:
+            stages = tuple({**p, "tolerances": {**p.get("tolerances", {}), "red_lights": 1}} if cfg.reward.weights[k][4] > 0
+                           else p for k, p in enumerate(stages))
         return cls(starts, total, c.reward_schedule, c.distance_schedule,
-                   round(cfg.reward.rules.ramp_fraction_of_stage2 * stage2), tuple(cfg.stage))
+                   round(cfg.reward.rules.ramp_fraction_of_stage2 * stage2), stages)
 
     def stage_at(self, step: int) -> int:
         """The curriculum stage of global step `step` (0-based)."""

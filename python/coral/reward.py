@@ -94,14 +94,22 @@ class StageAwareReward:
         s = self.cfg.safety
         k_hat = np.clip(s.curvature_gain_m * np.abs(_col(q, "curvature")), 0.0, 1.0)
         v_base = s.v_base_mps[self.stage]
-        return s.v_min_mps + (v_base - s.v_min_mps) * (1.0 - k_hat) ** 2
+        vt = s.v_min_mps + (v_base - s.v_min_mps) * (1.0 - k_hat) ** 2
+        if s.red_stop_decel_mps2 > 0:
+            red = _col(q, "in_stop_zone") > 0.5
+            d = np.maximum(_col(q, "stop_line_distance"), 0.0)
+            vt = np.where(red, np.minimum(vt, np.sqrt(2.0 * s.red_stop_decel_mps2 * d)), vt)
+        return vt
 
     def safety(self, q: npt.NDArray[np.float32]) -> F:
         s = self.cfg.safety
         v = _col(q, "speed")
         vt = self.target_speed(q)
-        base = 1.0 - np.abs(v - vt) / vt
-        over = -s.overspeed_weight * np.clip((v - s.overspeed_factor * vt) / vt, 0.0, 1.0)
+        # The paper's target never falls below v_min, so the floor changes
+        # nothing there; it keeps the term finite at a red light's line.
+        scale = np.maximum(vt, s.v_min_mps)
+        base = 1.0 - np.abs(v - vt) / scale
+        over = -s.overspeed_weight * np.clip((v - s.overspeed_factor * vt) / scale, 0.0, 1.0)
         thr = s.steer_speed_threshold_mps
         steer_speed = -s.steer_speed_weight * np.clip((np.abs(_col(q, "steer")) * v - thr) / thr, 0.0, 1.0)
         return base + over + steer_speed
@@ -132,6 +140,7 @@ class StageAwareReward:
         out = np.where(reasons == _REASON["collision"], t.crash, out)
         out = np.where(reasons == _REASON["timeout"], t.timeout, out)
         out = np.where(reasons == _REASON["overspeed"], t.overspeed, out)
+        out = np.where(reasons == _REASON["red_light"], t.red_light, out)
         return out
 
     # -- RewardFn -----------------------------------------------------------

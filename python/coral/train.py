@@ -333,7 +333,8 @@ def train(run: RunSpec) -> Path:
         raise ConfigError(f"--system {system} needs --vae (a vae.pt from `coral vae train --latent {LATENT[system]}`)")
     if system == "coral" and run.vae is not None:
         raise ConfigError("--vae is for the camera baselines (e2e_ppo, curla_ppo), not for coral")
-    cur = Curriculum.from_config(cfg, total)
+    # The red-light end is CORAL's: the baselines do not see the lights.
+    cur = Curriculum.from_config(cfg, total, red_light_end=system == "coral" and cfg.train.red_light_end)
 
     world = load_world(run.map)
     start_step = 0

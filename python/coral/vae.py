@@ -157,9 +157,10 @@ class VaeParams:
     #: Stop after this many epochs without a better validation loss (Carla-ppo: 10).
     patience_epochs: int = 10
     #: Hard cap on epochs. Carla-ppo had none (early stopping only). On the
-    #: 2-core machine an epoch over 10,000 frames takes about 80 s with both
-    #: cores free and 140 s on one (``benchmarks/vae_speed.py``), so 100
-    #: epochs (9,000 Adam steps) bound a run to 2-4 hours.
+    #: 2-core machines we measured, an epoch over 10,000 frames takes 80-180 s
+    #: with both cores free and 140-300 s on one (``benchmarks/vae_speed.py``;
+    #: the CPU model makes the difference), so 100 epochs (9,000 Adam steps)
+    #: bound a run to 2-8 hours.
     max_epochs: int = 100
     #: Seeds the split, the initial weights, the batch order, the flips and
     #: the latent noise.

@@ -29,6 +29,12 @@ pub struct Tolerances {
     pub off_route_steps: Option<u32>,
     pub opposite_lane_steps: Option<u32>,
     pub stuck_steps: Option<u32>,
+    /// Red lights run in the episode before it ends (1 = the first). Not in
+    /// the paper's table (inactive there and in `configs/coral.toml`); a
+    /// tuned config turns it on from Stage 2 (`train.red_light_end`). A
+    /// count, not consecutive steps; absent from a stage table = `None`.
+    #[serde(default)]
+    pub red_lights: Option<u32>,
 }
 
 impl Tolerances {
@@ -39,6 +45,7 @@ impl Tolerances {
         off_route_steps: None,
         opposite_lane_steps: None,
         stuck_steps: None,
+        red_lights: None,
     };
 }
 
@@ -105,6 +112,20 @@ impl StageParams {
                 self.d_max_m,
                 format!("must be > 0 and >= d_min_m ({})", self.d_min_m),
             ));
+        }
+        // A tolerance of 0 would end every training episode on its first step.
+        let t = &self.tolerances;
+        for (field, tol) in [
+            ("stage.tolerances.sidewalk_steps", t.sidewalk_steps),
+            ("stage.tolerances.off_road_steps", t.off_road_steps),
+            ("stage.tolerances.off_route_steps", t.off_route_steps),
+            ("stage.tolerances.opposite_lane_steps", t.opposite_lane_steps),
+            ("stage.tolerances.stuck_steps", t.stuck_steps),
+            ("stage.tolerances.red_lights", t.red_lights),
+        ] {
+            if tol == Some(0) {
+                return Err(SimError::config(field, 0, "must be >= 1 (leave it out to turn the criterion off)"));
+            }
         }
         let o = &self.off_route;
         d("stage.off_route.margin_m", o.margin_m)?;
@@ -239,10 +260,12 @@ pub enum TerminationReason {
     LaneDeparture = 9,
     /// Speed beyond `EnvConfig::overspeed_mps` (optional criterion).
     Overspeed = 10,
+    /// The stage's `Tolerances::red_lights`-th red light run (training only).
+    RedLight = 11,
 }
 
 impl TerminationReason {
-    pub const ALL: [TerminationReason; 10] = [
+    pub const ALL: [TerminationReason; 11] = [
         TerminationReason::Goal,
         TerminationReason::Collision,
         TerminationReason::Sidewalk,
@@ -253,6 +276,7 @@ impl TerminationReason {
         TerminationReason::Timeout,
         TerminationReason::LaneDeparture,
         TerminationReason::Overspeed,
+        TerminationReason::RedLight,
     ];
 
     pub fn name(self) -> &'static str {
@@ -267,6 +291,7 @@ impl TerminationReason {
             TerminationReason::Timeout => "timeout",
             TerminationReason::LaneDeparture => "lane_departure",
             TerminationReason::Overspeed => "overspeed",
+            TerminationReason::RedLight => "red_light",
         }
     }
 
@@ -297,6 +322,12 @@ mod tests {
         let mut c = EnvConfig::default();
         c.stage.d_min_m = -1.0;
         assert!(c.validate().unwrap_err().to_string().contains("stage.d_min_m"));
+        let mut c = EnvConfig::default();
+        c.stage.tolerances.red_lights = Some(0);
+        assert!(c.validate().unwrap_err().to_string().contains("stage.tolerances.red_lights"));
+        let mut c = EnvConfig::default();
+        c.stage.tolerances.stuck_steps = Some(0);
+        assert!(c.validate().unwrap_err().to_string().contains("stage.tolerances.stuck_steps"));
         let c = EnvConfig { goal_radius_m: f64::NAN, ..Default::default() };
         assert!(c.validate().unwrap_err().to_string().contains("goal_radius_m"));
     }
@@ -325,11 +356,12 @@ mod tests {
     fn reason_codes_and_names_are_unique() {
         let mut codes: Vec<u8> = TerminationReason::ALL.iter().map(|r| *r as u8).collect();
         let mut names: Vec<&str> = TerminationReason::ALL.iter().map(|r| r.name()).collect();
-        assert_eq!(codes, (1..=10).collect::<Vec<u8>>(), "codes are 1.. in order, 0 is 'none'");
+        assert_eq!(codes, (1..=11).collect::<Vec<u8>>(), "codes are 1.. in order, 0 is 'none'");
         codes.dedup();
         names.sort();
         names.dedup();
-        assert_eq!((codes.len(), names.len()), (10, 10));
+        assert_eq!((codes.len(), names.len()), (11, 11));
+        assert_eq!(TerminationReason::RedLight.name(), "red_light");
         assert_eq!(TerminationReason::LaneDeparture.name(), "lane_departure");
         assert_eq!(TerminationReason::Overspeed.name(), "overspeed");
         assert!(!TerminationReason::Overspeed.is_truncation() && !TerminationReason::LaneDeparture.is_truncation());

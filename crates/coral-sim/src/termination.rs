@@ -1,8 +1,9 @@
 //! Which criterion ends an episode, given the consecutive-step counters.
 //!
 //! Goal and collision end an episode in both modes. Training adds the
-//! per-stage tolerances of the paper's termination table; evaluation uses
-//! only its fixed stuck criterion. The step limit truncates in both. The
+//! per-stage tolerances of the paper's termination table (and, where a
+//! tuned config sets it, a count of red lights run); evaluation uses only
+//! its fixed stuck criterion, so it counts red lights without ending on them. The step limit truncates in both. The
 //! optional lane-departure and overspeed criteria (off unless configured;
 //! the E2E PPO baseline's environment sets them) are part of that
 //! environment's definition, so they apply in both modes too; so does the
@@ -18,6 +19,8 @@ pub struct Counters {
     pub off_route: u32,
     pub opposite_lane: u32,
     pub stuck: u32,
+    /// Red lights run so far in the episode (not consecutive).
+    pub red_lights: u32,
     /// Steps taken in the episode.
     pub steps: u32,
 }
@@ -32,7 +35,7 @@ pub struct Snapshot {
 
 /// The reason the episode ends on this step, if any. Order of precedence:
 /// goal, collision, lane departure, overspeed (the immediate criteria), the
-/// violation criteria in the table's order, timeout.
+/// violation criteria in the table's order, then red lights run, timeout.
 pub fn check(cfg: &EnvConfig, goal: bool, collision: bool, c: &Counters, now: &Snapshot) -> Option<TerminationReason> {
     use TerminationReason as R;
     if goal {
@@ -61,6 +64,7 @@ pub fn check(cfg: &EnvConfig, goal: bool, collision: bool, c: &Counters, now: &S
                 (t.off_route_steps, c.off_route, R::OffRoute),
                 (t.opposite_lane_steps, c.opposite_lane, R::OppositeLane),
                 (t.stuck_steps, c.stuck, R::Stuck),
+                (t.red_lights, c.red_lights, R::RedLight),
             ]
             .into_iter()
             .find_map(|(tol, n, r)| over(tol, n).then_some(r))
@@ -146,6 +150,30 @@ mod tests {
         assert_eq!(check(&cfg, false, false, &c, &Snapshot::default()), None);
         c.stuck = 600;
         assert_eq!(check(&cfg, false, false, &c, &Snapshot::default()), Some(TerminationReason::Stuck));
+    }
+
+    #[test]
+    fn red_lights_end_a_training_episode_at_the_tolerance_only() {
+        use TerminationReason as R;
+        let mut stage = StageParams::default();
+        stage.tolerances.red_lights = Some(2);
+        let train = EnvConfig { stage, ..Default::default() };
+        let now = Snapshot::default();
+        let at = |cfg: &EnvConfig, n: u32| check(cfg, false, false, &Counters { red_lights: n, steps: 10, ..Default::default() }, &now);
+        assert_eq!(at(&train, 1), None);
+        assert_eq!(at(&train, 2), Some(R::RedLight));
+        // Evaluation counts violations but never ends on them (the paper's protocol).
+        let eval = EnvConfig { mode: Mode::Eval, stage, ..Default::default() };
+        assert_eq!(at(&eval, 5), None);
+        // Off in the paper's stages and by default.
+        assert!(paper_stages().iter().all(|s| s.tolerances.red_lights.is_none()));
+        assert_eq!(at(&EnvConfig::default(), 5), None);
+        // After the table's criteria, before the timeout.
+        let c = Counters { off_road: 10_000, red_lights: 2, steps: 10_000, ..Default::default() };
+        let mut both = train.clone();
+        both.stage.tolerances.off_road_steps = Some(1);
+        assert_eq!(check(&both, false, false, &c, &now), Some(R::OffRoad));
+        assert_eq!(check(&train, false, false, &c, &now), Some(R::RedLight));
     }
 
     #[test]

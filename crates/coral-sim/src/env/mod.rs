@@ -445,6 +445,7 @@ impl Env {
             off_route: self.off_route_steps,
             opposite_lane: self.opposite_steps,
             stuck: self.stuck_steps,
+            red_lights: self.red_violations,
             steps: self.step,
         };
         let now = Snapshot { lane_offset_m: lane_offset, speed_mps: st.speed_mps };

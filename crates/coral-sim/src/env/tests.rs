@@ -130,6 +130,10 @@ fn driving_onto_the_sidewalk_counts_and_terminates_at_the_tolerance() {
 /// The four-way junction with lights: drive east through it, the light red
 /// for the whole approach.
 fn red_light_run(throttle_to: f64, stop: bool, steps: usize) -> (Run, Vec<f32>) {
+    red_light_run_with(EnvConfig::default(), throttle_to, stop, steps)
+}
+
+fn red_light_run_with(cfg: EnvConfig, throttle_to: f64, stop: bool, steps: usize) -> (Run, Vec<f32>) {
     let o = NetOpts { lights: true, ..Default::default() };
     let w = world(test_maps::four_way(80.0, &o), vec![]);
     let map = &w.map;
@@ -141,7 +145,7 @@ fn red_light_run(throttle_to: f64, stop: bool, steps: usize) -> (Run, Vec<f32>) 
     // Red starts green + yellow into the group's phase; start 1 s into red.
     offsets[light.controller as usize] = ctrl.group_offsets_s[light.group as usize] + ctrl.timing.green_s + ctrl.timing.yellow_s + 1.0;
     let ep = episode(&w, Vec2::new(-40.0, -1.75), Vec2::new(40.0, -1.75), 0.0, 0.0, offsets);
-    let mut r = Run::new(&w, EnvConfig::default(), ep);
+    let mut r = Run::new(&w, cfg, ep);
     let mut violations = Vec::new();
     for _ in 0..steps {
         let d = r.q(Q::StopLineDistance) as f64;
@@ -165,6 +169,23 @@ fn crossing_a_stop_line_on_red_is_one_violation() {
     let s = &r.env;
     assert_eq!(s.red_violations, 1);
     assert_eq!(s.red_encounters, 1);
+}
+
+#[test]
+fn a_red_light_tolerance_ends_the_training_episode_on_the_violation() {
+    let mut cfg = EnvConfig::default();
+    cfg.stage.tolerances.red_lights = Some(1);
+    let (r, v) = red_light_run_with(cfg, 6.0, false, 400);
+    // The violating step is the last: it ends the episode, so no value was pushed for it.
+    assert!(v.iter().all(|&x| x == 0.0));
+    assert_eq!(r.env.red_violations, 1);
+    assert_eq!(r.env.done, Some(TerminationReason::RedLight));
+    assert_eq!(r.q(Q::RedViolation), 1.0);
+    // Stopping at the same light does not end it.
+    let mut cfg = EnvConfig::default();
+    cfg.stage.tolerances.red_lights = Some(1);
+    let (r, _) = red_light_run_with(cfg, 6.0, true, 200);
+    assert_eq!(r.env.done, None);
 }
 
 #[test]
