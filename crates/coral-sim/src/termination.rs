@@ -3,7 +3,8 @@
 //! Goal and collision end an episode in both modes. Training adds the
 //! per-stage tolerances of the paper's termination table (and, where a
 //! tuned config sets it, a count of red lights run); evaluation uses only
-//! its fixed stuck criterion, so it counts red lights without ending on them. The step limit truncates in both. The
+//! its fixed stuck criterion, so it counts red lights without ending on
+//! them. The step limit truncates in both. The
 //! optional lane-departure and overspeed criteria (off unless configured;
 //! the E2E PPO baseline's environment sets them) are part of that
 //! environment's definition, so they apply in both modes too; so does the
