@@ -28,7 +28,7 @@ test-rust:
 
 test-python: build
 	$(BIN)/python -m mypy.stubtest coral._sim
-	$(BIN)/python -m mypy python/coral
+	$(BIN)/python -m mypy python/coral tools
 	$(BIN)/python -m pytest -q
 
 test: test-rust test-python

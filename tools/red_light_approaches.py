@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,6 +26,17 @@ from coral.env import QUANTITY
 from coral.evaluate import eval_config, load_episode_list
 from coral.maps import load_world
 from coral.models import load_policy
+
+
+@dataclass
+class Entry:
+    """One entry into a red light's stop zone, until the car leaves it."""
+
+    speed: float
+    distance: float
+    lowest: float
+    throttle: list[float] = field(default_factory=list)
+    brake: list[float] = field(default_factory=list)
 
 
 def main() -> None:
@@ -46,24 +58,24 @@ def main() -> None:
     col = {k: QUANTITY[k] for k in ("in_stop_zone", "speed", "stop_line_distance", "red_violation")}
     live = np.ones(n, dtype=bool)
     inside = np.zeros(n, dtype=bool)
-    entry: dict[int, dict[str, list[float] | float]] = {}
-    rows = []
+    entry: dict[int, Entry] = {}
+    rows: list[tuple[int, Entry, bool]] = []
     for _ in range(args.max_steps):
         obs = observer(env, rows=list(range(n))) if observer is not None else env.obs()
         act = np.ascontiguousarray(np.asarray(policy(obs), dtype=np.float32))
         env.step(act)
         q = env.quantities()
-        for i in np.flatnonzero(live):
+        for i in map(int, np.flatnonzero(live)):
             zone = q[i, col["in_stop_zone"]] > 0.5
             v = float(q[i, col["speed"]])
             if zone and not inside[i]:
-                entry[i] = {"speed": v, "distance": float(q[i, col["stop_line_distance"]]), "min": v,
-                            "throttle": [], "brake": []}
+                entry[i] = Entry(v, float(q[i, col["stop_line_distance"]]), v)
             if zone:
                 e = entry[i]
-                e["min"] = min(float(e["min"]), v)  # type: ignore[arg-type]
-                e["throttle"].append(float(np.clip(act[i, 1], 0, 1)))  # type: ignore[union-attr]
-                e["brake"].append(float(np.clip(act[i, 2], 0, 1)))  # type: ignore[union-attr]
+                e.lowest = min(e.lowest, v)
+                # The simulator clamps actions to the box: report what it applied.
+                e.throttle.append(float(np.clip(act[i, 1], 0, 1)))
+                e.brake.append(float(np.clip(act[i, 2], 0, 1)))
             if inside[i] and not zone:
                 e = entry.pop(i)
                 rows.append((i, e, bool(q[i, col["red_violation"]] > 0.5)))
@@ -74,12 +86,11 @@ def main() -> None:
     print("| env | entry speed (m/s) | entry distance (m) | lowest speed (m/s) | throttle | brake | steps | crossed on red |")
     print("|---:|---:|---:|---:|---:|---:|---:|:---|")
     for i, e, ran in rows:
-        thr, brk = e["throttle"], e["brake"]
-        print(f"| {i} | {e['speed']:.1f} | {e['distance']:.1f} | {e['min']:.1f} | {statistics.fmean(thr):.2f} | "
-              f"{statistics.fmean(brk):.2f} | {len(thr)} | {'yes' if ran else 'no'} |")
-    moving = [(e, ran) for _, e, ran in rows if float(e["speed"]) > 1.0]  # type: ignore[arg-type]
+        print(f"| {i} | {e.speed:.1f} | {e.distance:.1f} | {e.lowest:.1f} | {statistics.fmean(e.throttle):.2f} | "
+              f"{statistics.fmean(e.brake):.2f} | {len(e.throttle)} | {'yes' if ran else 'no'} |")
+    moving = [(e, ran) for _, e, ran in rows if e.speed > 1.0]
     if moving:
-        sp = [float(e["speed"]) for e, _ in moving]  # type: ignore[arg-type]
+        sp = [e.speed for e, _ in moving]
         print(f"\n{len(rows)} zone entries in {n} episodes; {len(moving)} while moving (> 1 m/s): entry speed "
               f"median {statistics.median(sp):.1f} m/s (range {min(sp):.1f}-{max(sp):.1f}), "
               f"{sum(ran for _, ran in moving)} of them crossed the line on red")
