@@ -67,8 +67,10 @@ def test_seed_and_reset_semantics(world: World, reward: ProgressReward) -> None:
     env.seed(11)
     assert np.array_equal(env.reset(), first), "same seed, same start"
     assert env.get_attr("episode") == eps
+    assert np.array_equal(env.reset(), first), "plain reset before any step keeps the fresh episodes"
+    env.step(np.zeros((3, 3), dtype=np.float32))
     nxt = env.reset()
-    assert env.get_attr("episode") != eps and not np.array_equal(nxt, first), "plain reset: next episodes"
+    assert env.get_attr("episode") != eps and not np.array_equal(nxt, first), "plain reset mid-episode: next episodes"
     env.seed(12)
     assert not np.array_equal(env.reset(), first)
     assert reward.resets >= 4
@@ -140,7 +142,7 @@ def test_step_returns_how_many_episodes_ended(world: World) -> None:
 
 def test_bad_construction(world: World, reward: ProgressReward) -> None:
     with pytest.raises(TypeError, match="reward_fn"):
-        CoralVecEnv(2, reward_fn=None, world=world)  # type: ignore[arg-type]
+        CoralVecEnv(2, reward_fn=42, world=world)  # type: ignore[arg-type]
     with pytest.raises(coral.ParseError, match="nbins"):
         CoralVecEnv(2, reward_fn=reward, world=world, config={"lidar": {"nbins": 3}})
     with pytest.raises(TypeError, match="either world= or town="):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import coral
+from coral._sim import ConfigError
 from coral.config import load_config
 from coral.curriculum import Curriculum
 from coral.env import QUANTITY, REASONS
@@ -322,3 +323,17 @@ def test_a_config_with_a_base_states_only_its_change(tmp_path) -> None:
     (tmp_path / "e.toml").write_text(f'base = "{DEFAULT_CONFIG}"\n[train]\nn_env = 8\n')
     with pytest.raises(ConfigError, match="n_env"):
         load_config(tmp_path / "e.toml")
+
+
+def test_stage_evaluations_scale_with_a_short_budget() -> None:
+    from coral.train import stage_eval_episodes
+
+    cfg = load_config()
+    assert stage_eval_episodes(cfg, 500_000) == 10, "the paper's budget: the paper's 10"
+    assert stage_eval_episodes(cfg, 1_000_000) == 10
+    assert stage_eval_episodes(cfg, 250_000) == 5
+    assert stage_eval_episodes(cfg, 8192) == 2, "at least 2"
+    off = load_config(overrides={"train.stage_eval_episodes": 0})
+    assert stage_eval_episodes(off, 8192) == 0
+    with pytest.raises(ConfigError, match="stage_eval_episodes"):
+        load_config(overrides={"train.stage_eval_episodes": -1})

@@ -98,14 +98,21 @@ class BatchEnv:
         seed: int = 0,
         threads: int = 0,
         episodes: list[str] | None = None,
-    ) -> BatchEnv: ...
+        loop: bool = False,
+    ) -> BatchEnv:
+        """`episodes`: episode specs (JSON) to play instead of sampling; env
+        i plays a contiguous block of `(len + i) // n_envs` entries in order
+        (the counts stable-baselines3's `evaluate_policy` expects), once, or
+        over and over with `loop=True`."""
     @property
     def n_envs(self) -> int: ...
     @property
     def obs_dim(self) -> int: ...
     def reset(self, seed: int | None = None) -> None:
         """Starts a new episode in every env; with `seed`, restarts each env's
-        episode stream from base seed `seed` (env i uses seed + i)."""
+        episode stream (sampling from base seed `seed`, a list from the start
+        of each env's block). Without, an episode not stepped yet (just
+        started) is kept; the others go on to their stream's next one."""
     def step(self, actions: npt.NDArray[np.float32]) -> int:
         """Steps every env with a C-contiguous float32 (n_envs, 3) array;
         returns how many episodes ended on this step."""
@@ -120,10 +127,16 @@ class BatchEnv:
     def terminal_camera(self) -> npt.NDArray[np.uint8]:
         """Last camera frames of the episodes that ended on the last step."""
     def active(self) -> list[bool]: ...
+    def list_index(self) -> list[int | None]:
+        """Per env, the list position of the episode it plays (None when
+        sampling or idle)."""
     def summaries(self) -> list[dict[str, Any] | None]: ...
     def episode(self, i: int) -> str | None: ...
     def poses(self) -> npt.NDArray[np.float64]:
         """(n_envs, 3) vehicle poses: x, y in metres, yaw in radians."""
+    def terminal_poses(self) -> npt.NDArray[np.float64]:
+        """(n_envs, 3) poses the last finished episodes ended with (valid
+        where `done()` is non-zero)."""
     def light_states(self, i: int) -> list[int]:
         """State of every light for env i: 1 green, 2 yellow, 3 red."""
     def set_stage(self, stage: str) -> None:

@@ -9,6 +9,7 @@ the Rust side validates.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import tomllib
 import typing
@@ -20,8 +21,13 @@ from coral._sim import ConfigError
 
 N_STAGES = 5
 
-#: The paper-faithful configuration shipped with the package's repository.
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "coral.toml"
+#: The configurations shipped inside the package (``coral/configs``; the
+#: repository's top-level ``configs`` links there), so an installed wheel
+#: has them too.
+CONFIG_DIR = Path(str(importlib.resources.files("coral").joinpath("configs")))
+
+#: The paper-faithful configuration.
+DEFAULT_CONFIG = CONFIG_DIR / "coral.toml"
 
 
 @dataclass(frozen=True)
@@ -304,6 +310,8 @@ def _validate(c: Config, src: str) -> None:
         raise bad("train.n_envs", t.n_envs, f"must be >= 1 and divide ppo.n_steps ({c.ppo.n_steps})")
     if t.total_steps < 1:
         raise bad("train.total_steps", t.total_steps, "must be >= 1")
+    if t.stage_eval_episodes < 0:
+        raise bad("train.stage_eval_episodes", t.stage_eval_episodes, "must be >= 0 (0 = no stage evaluations)")
     if t.lidar_bins < 0:
         raise bad("train.lidar_bins", t.lidar_bins, "must be >= 0")
     if not (math.isfinite(t.overspeed_end_mps) and t.overspeed_end_mps >= 0):

@@ -25,13 +25,13 @@ import numpy as np
 import numpy.typing as npt
 
 from coral._sim import BatchEnv, ConfigError, EpisodeError, World
-from coral.config import read_tables
+from coral.config import DEFAULT_CONFIG, read_tables
 from coral.atomic import atomic_open
 from coral.env import ACTION_HIGH, ACTION_LOW
 from coral.models import PolicyFn
 
 #: The repository's paper configuration (per-stage settings).
-PAPER_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "coral.toml"
+PAPER_CONFIG = DEFAULT_CONFIG
 
 #: A policy: a :data:`coral.models.PolicyFn`, or "autopilot" / "random".
 Policy = Union[PolicyFn, str]
@@ -201,8 +201,8 @@ def evaluate(
     :param stage: StageParams dict whose off-route criterion defines P_off
         (default: Stage 4 of ``configs/coral.toml``); its tolerances are
         ignored in evaluation mode.
-    :param n_envs: parallel environments (at most one per episode); env i
-        plays list entries i, i + N, ...
+    :param n_envs: parallel environments (at most one per episode); each
+        plays a contiguous block of the list (``BatchEnv`` deals them).
     :param progress: called with (finished, total) after each step on which
         episodes finished.
     :param config: extra environment config (e.g. ``{"lidar": {"n_bins":
@@ -236,8 +236,7 @@ def evaluate(
     env = BatchEnv(world, n, json.dumps(cfg), seed=seed, threads=threads, episodes=eps)
     rand = RandomPolicy(seed) if policy == "random" else None
     # playing[i]: the list position env i is playing (None once idle).
-    started = [0] * n
-    playing: list[int | None] = [i if i < len(eps) else None for i in range(n)]
+    playing: list[int | None] = env.list_index()
     results: dict[int, dict[str, Any]] = {}
     actions = np.zeros((n, 3), dtype=np.float32)
     total = len(eps)
@@ -279,9 +278,7 @@ def evaluate(
                 rand.forget(idx[pos])
             if on_result is not None:
                 on_result(r)
-            started[int(i)] += 1
-            nxt = int(i) + started[int(i)] * n
-            playing[int(i)] = nxt if nxt < len(eps) else None
+        playing = env.list_index()
         if progress is not None:
             progress(len(results), total)
     return [results[k] for k in range(total)]

@@ -539,6 +539,106 @@ class Painter:
         return out
 
 
+class LiveView:
+    """Top-down frames of live envs of a ``BatchEnv`` (``render_mode``
+    ``"rgb_array"`` / ``"human"`` of :class:`coral.env.CoralEnv` and
+    :class:`coral.vec_env.CoralVecEnv`): what :class:`Painter` draws for a
+    replay, built step by step from the simulator's state. Each env keeps
+    its episode's trail; after a step that ended an episode its frame is
+    that episode's last one (the pose and observation it ended with), as
+    the observation returned is.
+
+    :param config: the env config (JSON) the envs were built with (LiDAR,
+        vehicle size, goal radius).
+    """
+
+    def __init__(self, world: World, config: str, n_envs: int, *, size_px: int = 480, view_m: float = 60.0) -> None:
+        if size_px < 64:
+            raise ValueError(f"render size {size_px} px: must be >= 64")
+        full = json.loads(default_config())
+        cfg = json.loads(config)
+        self.lidar = {**full["lidar"], **dict(cfg.get("lidar", {}))}
+        self.vehicle = {**full["vehicle"], **dict(cfg.get("vehicle", {}))}
+        self.goal_radius_m = float(cfg.get("goal_radius_m", full["goal_radius_m"]))
+        n_bins = int(self.lidar["n_bins"])
+        self.lidar_slice = ObservationLayout.for_bins(n_bins).stream("lidar") if n_bins > 0 else slice(0, 0)
+        self.world_name = world.name
+        self.painter = Painter(world)
+        self.size_px = size_px
+        self.view_m = view_m
+        self.routes: list[Array] = [np.zeros((1, 2))] * n_envs
+        self.trails: list[list[Array]] = [[] for _ in range(n_envs)]
+        self.frames: list[Frame | None] = [None] * n_envs
+        self.ended = [False] * n_envs
+        self._figure: Any = None
+
+    def _frame(self, sim: BatchEnv, i: int, pose: Array, obs: npt.NDArray[np.float32], step: int,
+               reason: str | None) -> Frame:
+        q = sim.quantities()[i]
+        return Frame(step, float(pose[0]), float(pose[1]), float(pose[2]), float(q[QUANTITY["speed"]]) if step else 0.0,
+                     np.asarray(obs[self.lidar_slice], dtype=np.float64) * float(self.lidar["range_m"]),
+                     list(sim.light_states(i)), int(q[QUANTITY["light_state"]]) if step else 0,
+                     float(q[QUANTITY["light_distance"]]) if step else -1.0, reason)
+
+    def start(self, sim: BatchEnv, i: int) -> None:
+        """Env ``i`` is at the start of its current episode."""
+        spec = sim.episode(i)
+        if spec is not None:
+            wps = json.loads(spec)["route"]["waypoints"]
+            self.routes[i] = _arr([(w["x"], w["y"]) for w in wps])
+        pose = sim.poses()[i].copy()
+        self.trails[i] = [pose]
+        self.frames[i] = self._frame(sim, i, pose, sim.obs()[i], 0, None)
+        self.ended[i] = False
+
+    def record(self, sim: BatchEnv, i: int, *, ended: bool) -> None:
+        """Env ``i`` has stepped; ``ended``: its episode ended on this step."""
+        if self.ended[i]:
+            # The step after an episode's end belongs to the next one.
+            self.start(sim, i)
+        if ended and sim.done()[i]:
+            pose = sim.terminal_poses()[i].copy()
+            s = sim.summaries()[i]
+            reason = str(s["reason"]) if s is not None else REASONS.get(int(sim.reasons()[i]), "?")
+            obs = sim.terminal_obs()[i]
+        else:
+            pose, reason, obs = sim.poses()[i].copy(), None, sim.obs()[i]
+        self.trails[i].append(pose)
+        self.frames[i] = self._frame(sim, i, pose, obs, len(self.trails[i]) - 1, reason)
+        self.ended[i] = bool(ended and sim.done()[i])
+
+    def image(self, i: int) -> npt.NDArray[np.uint8]:
+        """Env ``i``'s current frame, ``(size_px, size_px, 3)`` uint8."""
+        f = self.frames[i]
+        if f is None:
+            raise RuntimeError(f"env {i} has no frame yet: call start() first")
+        rp = Replay(self.world_name, self.routes[i], self.goal_radius_m, float(self.lidar["fov_deg"]),
+                    float(self.lidar["range_m"]), np.asarray(self.trails[i]), [f], {},
+                    float(self.vehicle["length_m"]), float(self.vehicle["width_m"]))
+        img = self.painter.frame(rp, 0, size_px=self.size_px, view_m=self.view_m)
+        return np.asarray(img, dtype=np.uint8)
+
+    def show(self, frame: npt.NDArray[np.uint8]) -> None:
+        """Shows ``frame`` in a window (render_mode "human")."""
+        import matplotlib.pyplot as plt
+
+        if self._figure is None:
+            plt.ion()
+            self._figure = plt.figure("coral")
+            self._axes_image = self._figure.add_subplot().imshow(frame)
+            self._figure.axes[0].set_axis_off()
+        else:
+            self._axes_image.set_data(frame)
+        plt.pause(0.001)
+
+    def close(self) -> None:
+        if self._figure is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._figure)
+            self._figure = None
+
+
 def _save_png(img: Image.Image, path: Path) -> None:
     with atomic_path(path, suffix=".png") as tmp:
         img.save(tmp, format="PNG", optimize=False, compress_level=6)

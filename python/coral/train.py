@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import shutil
 import sys
 import time
@@ -172,7 +173,9 @@ class CoralCallback(BaseCallback):
             return
         # The policy's observation size, and the run's step limit as timeout.
         extra = {"lidar": {"n_bins": self.lidar}, "max_steps": self.cfg.train.episode_step_limit}
-        n = self.cfg.train.stage_eval_episodes
+        n = stage_eval_episodes(self.cfg, self.cur.total_steps)
+        if n == 0:
+            return
         # The policy being trained, played as a saved one would be.
         system = ModelSystem(self.run.system, self.lidar, self.system_env,
                              None if self.run.system == "coral" else self.observer)
@@ -206,9 +209,10 @@ class CoralCallback(BaseCallback):
             return
         self.last_print = now
         rate = (step - self.start_step) / max(now - self.t0, 1e-9)
-        succ = np.mean([e["success"] for e in self.recent]) * 100 if self.recent else float("nan")
+        # No success rate before the first episode ends (not "nan%").
+        succ = f"{np.mean([e['success'] for e in self.recent]) * 100:.0f}%" if self.recent else "-"
         line = (f"step {step:,}/{self.cur.total_steps:,}  stage {self.stage}  {rate:,.0f} steps/s  "
-                f"success {succ:.0f}% (last {len(self.recent)})  episodes {self.episodes}")
+                f"success {succ} (last {len(self.recent)})  episodes {self.episodes}")
         if sys.stderr.isatty():
             sys.stderr.write("\r[coral] " + line + "   ")
         else:
@@ -281,6 +285,23 @@ class CoralCallback(BaseCallback):
         self.evals.clear()
         self.save_checkpoint(step, reason="end of budget", final=True)
         self.print_progress(step, force=True)
+
+
+#: Fewest episodes a scaled-down stage evaluation plays.
+MIN_STAGE_EVAL_EPISODES = 2
+
+
+def stage_eval_episodes(cfg: Config, total_steps: int) -> int:
+    """Episodes per stage evaluation: ``train.stage_eval_episodes`` (the
+    paper's 10) for a run of the full budget or longer, and in proportion
+    for a shorter one (but at least 2, so that a stage's cell still pools
+    4), so that a short run spends its time on training rather than on ten
+    fixed-size evaluations; 0 turns them off."""
+    n = cfg.train.stage_eval_episodes
+    budget = cfg.curriculum.budget_steps
+    if n == 0 or total_steps >= budget:
+        return n
+    return min(n, max(MIN_STAGE_EVAL_EPISODES, math.ceil(n * total_steps / budget)))
 
 
 def append_progress(path: Path, row: dict[str, Any], columns: list[str]) -> None:

@@ -11,7 +11,8 @@ import numpy.typing as npt
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from coral._sim import BatchEnv, ConfigError, InputError, World
-from coral.env import TRUNCATED, ObservationLayout, RewardFn, _config_json, _lidar_bins, _world, action_space
+from coral.env import (TRUNCATED, ObservationLayout, RewardArg, _config_json, _lidar_bins, _world, action_space,
+                       check_render_mode, claim_reward, list_used_up, release_reward)
 
 
 class CoralVecEnv(VecEnv):
@@ -28,19 +29,38 @@ class CoralVecEnv(VecEnv):
     :param world: a :class:`coral.World` (built-in town or loaded map); or
     :param town: a built-in town preset (default ``coral.DEFAULT_PRESET``)
         generated from ``town_seed``, or a path to an OpenDRIVE .xodr file.
-    :param reward_fn: turns per-step quantities into rewards (:class:`RewardFn`).
+    :param reward_fn: turns per-step quantities into rewards
+        (:class:`coral.env.RewardFn`); this VecEnv then owns it (one reward
+        object cannot serve two envs). A zero-argument factory of one is
+        called once; None gives the paper's reward at Stage 4
+        (:func:`coral.env.default_reward`).
     :param config: environment config (dict or JSON; unknown keys rejected),
         see ``coral.default_config()``.
     :param seed: base seed; env i samples its episodes from seed + i.
     :param threads: worker threads for stepping (0 = all cores).
-    :param episodes: episode specs (JSON) to play in order instead of sampling.
+    :param episodes: episode specs (JSON) to play instead of sampling, each
+        once: env i plays a contiguous block of ``(len + i) // n_envs``
+        entries in order (the episode counts stable-baselines3's
+        ``evaluate_policy(n_eval_episodes=len)`` expects per env). An env
+        whose block is done sits idle (reward 0, never done, ``infos[i]
+        ["idle"] = True``) until the whole list is played; then ``step()``
+        and ``reset()`` raise :class:`coral.EpisodeError`.
+    :param loop: replay each env's block over and over instead.
+    :param render_mode: None or ``"rgb_array"``: ``render()`` tiles the
+        envs' top-down views, ``get_images()`` returns them (what
+        ``VecVideoRecorder`` records).
+
+    ``reset()`` keeps episodes that have not been stepped yet (after an
+    auto-reset, or right after construction) and starts the next one in
+    envs that are mid-episode; ``seed(s)`` before ``reset()`` restarts every
+    stream.
     """
 
     def __init__(
         self,
         n_envs: int = 16,
         *,
-        reward_fn: RewardFn,
+        reward_fn: RewardArg = None,
         world: World | None = None,
         town: str | None = None,
         town_seed: int = 0,
@@ -48,16 +68,29 @@ class CoralVecEnv(VecEnv):
         seed: int = 0,
         threads: int = 0,
         episodes: Sequence[str] | None = None,
+        loop: bool = False,
+        render_mode: str | None = None,
+        render_size_px: int = 320,
     ) -> None:
-        if not callable(reward_fn):
-            raise TypeError(f"reward_fn must be callable, got {type(reward_fn).__name__}")
+        if render_mode == "human":
+            raise ValueError("CoralVecEnv renders render_mode='rgb_array' only; show its frames yourself")
+        check_render_mode(render_mode)
         self.world = _world(world, town, town_seed)
         cfg = _config_json(config)
         self.sim = BatchEnv(self.world, n_envs, cfg, seed=seed, threads=threads,
-                            episodes=list(episodes) if episodes is not None else None)
+                            episodes=list(episodes) if episodes is not None else None, loop=loop)
         self.layout = ObservationLayout.for_bins(_lidar_bins(cfg))
-        self.reward_fn = reward_fn
-        self.render_mode = None
+        self.reward_fn = claim_reward(reward_fn, self)
+        self.render_mode = render_mode
+        # A list played once can leave envs idle; their rewards are zeroed.
+        self._n_listed = len(episodes) if episodes is not None and not loop else 0
+        self._view: Any = None
+        if render_mode is not None:
+            from coral.render import LiveView
+
+            self._view = LiveView(self.world, cfg, n_envs, size_px=render_size_px)
+            for i in range(n_envs):
+                self._view.start(self.sim, i)
         self._base_seed = seed
         self._actions = np.zeros((n_envs, 3), dtype=np.float32)
         self._env_indices = range(n_envs)
@@ -85,9 +118,14 @@ class CoralVecEnv(VecEnv):
         if seed is not None:
             self._base_seed = int(seed)
         self.sim.reset(seed)
+        if self._n_listed and not any(self.sim.active()):
+            raise list_used_up(self._n_listed)
         self.reward_fn.reset(self.num_envs)
         self._reset_seeds()
         self._reset_options()
+        if self._view is not None:
+            for i in range(self.num_envs):
+                self._view.start(self.sim, i)
         return self._obs.copy()
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -104,11 +142,23 @@ class CoralVecEnv(VecEnv):
 
     def step_wait(self) -> VecEnvStepReturn:
         sim = self.sim
+        idle: list[int] = []
+        if self._n_listed:
+            idle = [i for i, a in enumerate(sim.active()) if not a]
+            if len(idle) == self.num_envs:
+                raise list_used_up(self._n_listed)
         ended = sim.step(self._actions)
         done = self._done
         rewards = np.asarray(self.reward_fn(self._quantities, done, self._reasons), dtype=np.float32)
         obs = self._obs.copy()
         infos: list[dict[str, Any]] = [{} for _ in self._env_indices]
+        for i in idle:
+            rewards[i] = 0.0
+            infos[i]["idle"] = True
+        if self._view is not None:
+            for i in self._env_indices:
+                if i not in idle:
+                    self._view.record(sim, i, ended=bool(done[i]))
         if ended:
             summaries = sim.summaries()
             terms = getattr(self.reward_fn, "finished_terms", None)
@@ -122,7 +172,14 @@ class CoralVecEnv(VecEnv):
         return obs, rewards, done.astype(bool), infos
 
     def close(self) -> None:
-        pass
+        release_reward(self.reward_fn, self)
+
+    def get_images(self) -> Sequence[npt.NDArray[np.uint8] | None]:
+        """Every env's top-down view (``render_mode="rgb_array"``), each
+        ``(H, W, 3)`` uint8; Nones without a render mode."""
+        if self._view is None:
+            return [None for _ in self._env_indices]
+        return [self._view.image(i) for i in self._env_indices]
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """Per-env attributes: ``episode`` (current episode spec as JSON),
@@ -131,7 +188,7 @@ class CoralVecEnv(VecEnv):
         if attr_name == "episode":
             return [self.sim.episode(int(i)) for i in idx]
         if attr_name == "render_mode":
-            return [None for _ in idx]
+            return [self.render_mode for _ in idx]
         if not hasattr(self, attr_name):
             raise AttributeError(f"CoralVecEnv has no attribute {attr_name!r}")
         return [getattr(self, attr_name) for _ in idx]

@@ -228,10 +228,13 @@ impl PyBatchEnv {
 #[pymethods]
 impl PyBatchEnv {
     /// `config` is an environment config as JSON (unknown keys rejected);
-    /// `episodes`, if given, is a list of episode specs (JSON) to play in
-    /// order instead of sampling; `threads = 0` uses all cores.
+    /// `episodes`, if given, is a list of episode specs (JSON) to play
+    /// instead of sampling: env i plays a contiguous block of it in order
+    /// (`list_share`), once, or over and over with `loop = True`;
+    /// `threads = 0` uses all cores.
     #[new]
-    #[pyo3(signature = (world, n_envs, config = "{}", seed = 0, threads = 0, episodes = None))]
+    #[pyo3(signature = (world, n_envs, config = "{}", seed = 0, threads = 0, episodes = None, r#loop = false))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
         world: &PyWorld,
@@ -240,6 +243,7 @@ impl PyBatchEnv {
         seed: u64,
         threads: usize,
         episodes: Option<Vec<String>>,
+        r#loop: bool,
     ) -> PyResult<PyBatchEnv> {
         let cfg = EnvConfig::from_json(config).py_err()?;
         let source = match episodes {
@@ -251,9 +255,16 @@ impl PyBatchEnv {
                     .map(|(i, s)| EpisodeSpec::from_json(s).map_err(|e| coral_sim::SimError::episode(format!("episode {i}: {e}"))))
                     .collect::<Result<Vec<_>, _>>()
                     .py_err()?;
-                EpisodeSource::List(Arc::new(specs))
+                if r#loop {
+                    EpisodeSource::Loop(Arc::new(specs))
+                } else {
+                    EpisodeSource::List(Arc::new(specs))
+                }
             }
         };
+        if r#loop && matches!(source, EpisodeSource::Sampled { .. }) {
+            return Err(errors::ConfigError::new_err("loop = True needs an episode list (episodes=...)"));
+        }
         let world = world.inner.clone();
         let inner = py.detach(move || -> coral_sim::Result<BatchEnv> {
             let mut b = BatchEnv::new(world, cfg, n_envs, threads, source)?;
@@ -290,8 +301,10 @@ impl PyBatchEnv {
     }
 
     /// Starts a new episode in every env. With `seed`, every env's episode
-    /// stream restarts from base seed `seed` (env i uses seed + i); without,
-    /// each env goes on to the next episode of its stream.
+    /// stream restarts (sampling from base seed `seed`, a list from the
+    /// start of each env's block); without, each env that has stepped in its
+    /// episode goes on to the next one of its stream, and an episode not
+    /// stepped yet (just started by construction or an auto-reset) is kept.
     #[pyo3(signature = (seed = None))]
     fn reset(&mut self, py: Python<'_>, seed: Option<u64>) -> PyResult<()> {
         let inner = &mut self.inner;
@@ -364,10 +377,16 @@ impl PyBatchEnv {
         self.reasons.bind(py).clone()
     }
 
-    /// Whether env i still has episodes to play (False once an episode list
-    /// is used up).
+    /// Whether env i still has episodes to play (False once its block of an
+    /// episode list is used up).
     fn active(&self) -> Vec<bool> {
         (0..self.inner.n_envs()).map(|i| self.inner.active(i)).collect()
+    }
+
+    /// Per env, the list position of the episode it is playing (None when
+    /// sampling or idle).
+    fn list_index(&self) -> Vec<Option<usize>> {
+        (0..self.inner.n_envs()).map(|i| self.inner.list_index(i)).collect()
     }
 
     /// Summaries of the episodes that ended on the last step: a list with a
@@ -409,6 +428,21 @@ impl PyBatchEnv {
             for i in 0..n {
                 let st = self.inner.env(i).vehicle().state();
                 s[3 * i..3 * i + 3].copy_from_slice(&[st.position.x, st.position.y, st.yaw_rad]);
+            }
+        }
+        a
+    }
+
+    /// Vehicle pose each env ended its last episode with, (n_envs, 3): x,
+    /// y (m), yaw (rad); valid where `done()` is non-zero.
+    fn terminal_poses<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let n = self.inner.n_envs();
+        let a = PyArray2::zeros(py, [n, 3], false);
+        {
+            let mut w = a.readwrite();
+            let s = w.as_slice_mut().expect("fresh array is contiguous");
+            for i in 0..n {
+                s[3 * i..3 * i + 3].copy_from_slice(&self.inner.terminal_pose(i));
             }
         }
         a

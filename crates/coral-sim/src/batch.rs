@@ -32,9 +32,32 @@ pub enum EpisodeSource {
     /// Sampled at the current stage's distances; env i's k-th episode uses
     /// seed `mix(base_seed + i, k)`.
     Sampled { base_seed: u64 },
-    /// A fixed list (evaluation): env i plays episodes i, i + N, i + 2N, ...
-    /// and goes idle when its share is done.
+    /// A fixed list (evaluation), played once: env i plays a contiguous
+    /// block of [`list_share`] entries, in list order, and goes idle when its
+    /// block is done. The blocks have the sizes stable-baselines3's
+    /// `evaluate_policy` counts per env (`(len + i) / N`), so a list of `n`
+    /// entries serves exactly `evaluate_policy(n_eval_episodes=n)`.
     List(Arc<Vec<EpisodeSpec>>),
+    /// The same blocks, each played over and over (env i never goes idle).
+    Loop(Arc<Vec<EpisodeSpec>>),
+}
+
+impl EpisodeSource {
+    /// The episode list, for the list sources.
+    pub fn list(&self) -> Option<&Arc<Vec<EpisodeSpec>>> {
+        match self {
+            EpisodeSource::Sampled { .. } => None,
+            EpisodeSource::List(l) | EpisodeSource::Loop(l) => Some(l),
+        }
+    }
+}
+
+/// Env `i`'s block of a `len`-entry list dealt to `n` envs: (first entry,
+/// entry count). Earlier envs get the smaller blocks, as
+/// stable-baselines3's `evaluate_policy` expects.
+pub fn list_share(len: usize, n: usize, i: usize) -> (usize, usize) {
+    let first: usize = (0..i).map(|j| (len + j) / n).sum();
+    (first, (len + i) / n)
 }
 
 /// Done codes written per env and step.
@@ -88,6 +111,14 @@ struct Slot {
     /// Episodes started by this env so far.
     started: u64,
     active: bool,
+    /// The current episode has not been stepped yet: a reset without a
+    /// seed keeps it instead of skipping it (Gymnasium's reset after an
+    /// auto-reset, or right after construction).
+    fresh: bool,
+    /// List position of the current episode (list sources).
+    list_index: Option<usize>,
+    /// Vehicle pose (x, y, yaw) at the end of the last finished episode.
+    terminal_pose: [f64; 3],
     summary: Option<EpisodeSummary>,
     /// The env's camera (its scratch space), when enabled.
     camera: Option<Camera>,
@@ -153,9 +184,17 @@ impl BatchEnv {
         if n_envs == 0 {
             return Err(SimError::config("n_envs", 0, "must be >= 1"));
         }
-        if let EpisodeSource::List(l) = &source {
+        if let Some(l) = source.list() {
             if l.is_empty() {
                 return Err(SimError::config("episodes", "[]", "episode list is empty"));
+            }
+            if matches!(source, EpisodeSource::Loop(_)) && l.len() < n_envs {
+                // An env with an empty block would have nothing to loop over.
+                return Err(SimError::config(
+                    "episodes",
+                    l.len(),
+                    format!("a looped list needs at least one entry per env ({n_envs} envs)"),
+                ));
             }
         }
         let generation = FORK_GENERATION.load(Ordering::SeqCst);
@@ -174,7 +213,16 @@ impl BatchEnv {
         let mut slots = Vec::with_capacity(n_envs);
         for _ in 0..n_envs {
             let camera = if frame_len > 0 { Some(Camera::new(cam_cfg)?) } else { None };
-            slots.push(Slot { env: Env::new(world.clone(), cfg.clone())?, started: 0, active: false, summary: None, camera });
+            slots.push(Slot {
+                env: Env::new(world.clone(), cfg.clone())?,
+                started: 0,
+                active: false,
+                fresh: false,
+                list_index: None,
+                terminal_pose: [0.0; 3],
+                summary: None,
+                camera,
+            });
         }
         let obs_dim = slots[0].env.obs_dim();
         Ok(BatchEnv {
@@ -261,6 +309,23 @@ impl BatchEnv {
         self.slots[i].active
     }
 
+    /// Vehicle pose (x, y in m, yaw in rad) env i ended its last episode
+    /// with (valid where done, like `terminal_obs`).
+    pub fn terminal_pose(&self, i: usize) -> [f64; 3] {
+        self.slots[i].terminal_pose
+    }
+
+    /// List position of the episode env i is playing (list sources, while
+    /// active).
+    pub fn list_index(&self, i: usize) -> Option<usize> {
+        let s = &self.slots[i];
+        if s.active {
+            s.list_index
+        } else {
+            None
+        }
+    }
+
     /// Summary of the episode env i finished on the last step.
     pub fn summary(&self, i: usize) -> Option<&EpisodeSummary> {
         if self.done[i] != RUNNING {
@@ -278,7 +343,8 @@ impl BatchEnv {
         &self.source
     }
 
-    /// Sets every env's stage; checks it by sampling one episode so that an
+    /// Sets every env's stage (the next `reset` then starts new-stage episodes
+    /// everywhere); checks it by sampling one episode so that an
     /// impossible distance range fails here, not mid-rollout.
     pub fn set_stage(&mut self, stage: StageParams) -> Result<()> {
         stage.validate()?;
@@ -290,14 +356,19 @@ impl BatchEnv {
         }
         for s in &mut self.slots {
             s.env.set_stage(stage)?;
+            // An episode sampled for the old stage is not kept by a reset.
+            s.fresh = false;
         }
         Ok(())
     }
 
-    /// Starts a new episode in every env, abandoning the current ones. With
-    /// `seed`, each env's episode stream restarts (sampling from that base
-    /// seed, a list from its first entries); without, each env goes on to
-    /// the next episode of its stream.
+    /// Starts a new episode in every env. With `seed`, each env's episode
+    /// stream restarts (sampling from that base seed, a list from the first
+    /// entry of each env's block). Without, each env that has stepped in its
+    /// current episode abandons it and goes on to the next of its stream,
+    /// while an episode not stepped yet (just started, by construction or
+    /// auto-reset) is kept: nothing is skipped. An env whose list block is
+    /// used up stays idle.
     pub fn reset(&mut self, seed: Option<u64>) -> Result<()> {
         if let (Some(s), EpisodeSource::Sampled { base_seed }) = (seed, &mut self.source) {
             *base_seed = s;
@@ -314,10 +385,15 @@ impl BatchEnv {
         let restart = seed.is_some();
         let fl = self.frame_len;
         let work = |(i, ((slot, o), cam)): ResetRow<'_>| {
+            slot.summary = None;
             if restart {
                 slot.started = 0;
+            } else if slot.fresh && slot.active {
+                // Keep the unstepped episode: its first observation and
+                // camera frame are still in the buffers, written when it
+                // started (nothing else writes an env's row in between).
+                return Ok(());
             }
-            slot.summary = None;
             start_next(slot, i, n, &source, o)?;
             if slot.active {
                 slot.render(cam)?;
@@ -363,10 +439,13 @@ impl BatchEnv {
             if !slot.active {
                 return Ok(());
             }
+            slot.fresh = false;
             if let Some(why) = slot.env.step(*a, o, q)? {
                 *d = if why.is_truncation() { TRUNCATED } else { TERMINATED };
                 *r = why as u8;
                 slot.summary = slot.env.summary();
+                let st = slot.env.vehicle().state();
+                slot.terminal_pose = [st.position.x, st.position.y, st.yaw_rad];
                 t.copy_from_slice(o);
                 slot.render(tcam)?;
                 start_next(slot, i, n, source, o)?;
@@ -448,22 +527,34 @@ fn build_pool(threads: usize) -> Result<rayon::ThreadPool> {
 
 /// Starts env i's next episode, or marks it idle when its list share is done.
 fn start_next(slot: &mut Slot, i: usize, n: usize, source: &EpisodeSource, obs: &mut [f32]) -> Result<()> {
-    let k = slot.started;
-    let episode = match source {
-        EpisodeSource::Sampled { base_seed } => {
-            let seed = mix(base_seed.wrapping_add(i as u64), k);
-            Some(slot.env.sample_episode(seed)?)
+    let k = slot.started as usize;
+    let position = match source {
+        EpisodeSource::Sampled { .. } => None,
+        EpisodeSource::List(list) => {
+            let (first, count) = list_share(list.len(), n, i);
+            (k < count).then_some(first + k)
         }
-        EpisodeSource::List(list) => list.get(i + k as usize * n).cloned(),
+        EpisodeSource::Loop(list) => {
+            let (first, count) = list_share(list.len(), n, i);
+            Some(first + k % count)
+        }
     };
+    let episode = match (source, position) {
+        (EpisodeSource::Sampled { base_seed }, _) => Some(slot.env.sample_episode(mix(base_seed.wrapping_add(i as u64), k as u64))?),
+        (_, Some(p)) => source.list().map(|l| l[p].clone()),
+        (_, None) => None,
+    };
+    slot.list_index = position;
     match episode {
         Some(ep) => {
             slot.started += 1;
             slot.active = true;
+            slot.fresh = true;
             slot.env.reset(ep, obs)
         }
         None => {
             slot.active = false;
+            slot.fresh = false;
             Ok(())
         }
     }
@@ -591,8 +682,94 @@ mod tests {
         let mut seeds: Vec<u64> = seen.iter().map(|x| x.1).collect();
         seeds.sort();
         assert_eq!(seeds, vec![0, 1, 2, 3, 4]);
-        // Env 0 plays list entries 0, 2, 4; env 1 plays 1, 3.
-        assert!(seen.iter().all(|&(i, seed)| seed as usize % 2 == i));
+        // Env 0 plays list entries 0, 1; env 1 plays 2, 3, 4 (the block
+        // sizes evaluate_policy counts), each block in order.
+        let env0: Vec<u64> = seen.iter().filter(|x| x.0 == 0).map(|x| x.1).collect();
+        let env1: Vec<u64> = seen.iter().filter(|x| x.0 == 1).map(|x| x.1).collect();
+        assert_eq!((env0, env1), (vec![0, 1], vec![2, 3, 4]));
+    }
+
+    #[test]
+    fn list_shares_are_contiguous_and_sized_as_evaluate_policy_counts() {
+        for (len, n) in [(5, 2), (100, 16), (3, 4), (7, 7), (1, 1)] {
+            let mut next = 0;
+            for i in 0..n {
+                let (first, count) = list_share(len, n, i);
+                assert_eq!((first, count), (next, (len + i) / n), "len {len}, n {n}, env {i}");
+                next += count;
+            }
+            assert_eq!(next, len);
+        }
+    }
+
+    fn list_batch(n_envs: usize, n_eps: u64, looped: bool) -> (BatchEnv, Vec<EpisodeSpec>) {
+        let w = grid_world();
+        let s = crate::episode::EpisodeSampler::new(&w.map, Default::default()).unwrap();
+        let eps: Vec<EpisodeSpec> = (0..n_eps).map(|k| s.sample(k, 10.0, 20.0).unwrap()).collect();
+        let mut c = cfg();
+        c.mode = crate::config::Mode::Eval;
+        let l = Arc::new(eps.clone());
+        let src = if looped { EpisodeSource::Loop(l) } else { EpisodeSource::List(l) };
+        let mut b = BatchEnv::new(w, c, n_envs, 1, src).unwrap();
+        b.reset(None).unwrap();
+        (b, eps)
+    }
+
+    #[test]
+    fn reset_without_seed_keeps_an_episode_not_stepped_yet() {
+        let (mut b, _) = list_batch(1, 4, false);
+        assert_eq!(b.list_index(0), Some(0));
+        // Right after construction: kept.
+        b.reset(None).unwrap();
+        assert_eq!(b.list_index(0), Some(0));
+        // Stepped: abandoned for the next entry, which is then kept.
+        b.step(&[0.0, 0.0, 0.0]).unwrap();
+        b.reset(None).unwrap();
+        assert_eq!(b.list_index(0), Some(1));
+        b.reset(None).unwrap();
+        assert_eq!(b.list_index(0), Some(1));
+        // A seed restarts the stream.
+        b.reset(Some(3)).unwrap();
+        assert_eq!(b.list_index(0), Some(0));
+        // An auto-reset's new episode is kept by the next reset.
+        let mut acts = vec![0.0; 3];
+        loop {
+            b.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+            b.step(&acts).unwrap();
+            if b.done()[0] != RUNNING {
+                break;
+            }
+        }
+        assert_eq!(b.list_index(0), Some(1));
+        b.reset(None).unwrap();
+        assert_eq!(b.list_index(0), Some(1));
+        // Used up: idle.
+        for _ in 0..3 {
+            b.step(&[0.0, 0.0, 0.0]).unwrap();
+            b.reset(None).unwrap();
+        }
+        assert!(!b.active(0));
+        assert_eq!(b.list_index(0), None);
+    }
+
+    #[test]
+    fn a_looped_list_replays_each_block() {
+        let (mut b, eps) = list_batch(2, 5, true);
+        let mut seen = vec![Vec::new(), Vec::new()];
+        for _ in 0..8 {
+            for (i, s) in seen.iter_mut().enumerate() {
+                s.push(b.list_index(i).unwrap());
+            }
+            b.step(&[0.0; 6]).unwrap();
+            b.reset(None).unwrap();
+        }
+        assert_eq!(seen[0], vec![0, 1, 0, 1, 0, 1, 0, 1]);
+        assert_eq!(seen[1], vec![2, 3, 4, 2, 3, 4, 2, 3]);
+        assert!(b.active(0) && b.active(1));
+        let w = grid_world();
+        let too_short = EpisodeSource::Loop(Arc::new(eps[..1].to_vec()));
+        let err = BatchEnv::new(w, cfg(), 2, 1, too_short).err().expect("a looped list shorter than the batch is refused");
+        assert!(err.to_string().contains("at least one entry per env"), "{err}");
     }
 
     #[test]
