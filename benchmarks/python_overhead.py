@@ -21,8 +21,8 @@ import time
 import numpy as np
 
 from coral import DEFAULT_PRESET, BatchEnv, World
-from coral.env import QUANTITY
-from coral.vec_env import CoralVecEnv
+from coral.sim.quantities import QUANTITY
+from coral.envs.vec_env import CoralVecEnv
 
 
 def progress_reward(q: np.ndarray, done: np.ndarray, reasons: np.ndarray) -> np.ndarray:

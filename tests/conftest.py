@@ -7,7 +7,7 @@ import numpy.typing as npt
 import pytest
 
 from coral import DEFAULT_PRESET, World
-from coral.env import QUANTITY
+from coral.sim.quantities import QUANTITY
 
 
 class ProgressReward:

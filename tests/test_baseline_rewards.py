@@ -1,4 +1,4 @@
-"""The two PPO baselines' rewards (coral.baseline_rewards) against hand
+"""The two PPO baselines' rewards (coral.rewards.baselines) against hand
 computations, their config sections, and what the simulator provides for
 them: the lane-centred quantities and the optional episode ends."""
 
@@ -13,13 +13,12 @@ from conftest import ProgressReward
 
 import coral
 from coral import BatchEnv, World
-from coral.baseline_rewards import (CuRLAReward, E2EReward, angle_factor, centring_factor, collision_penalty,
-                                    curla_speed_term, e2e_speed_term)
+from coral.rewards.baselines import CuRLAReward, E2EReward, angle_factor, centring_factor, collision_penalty, curla_speed_term, e2e_speed_term
 from coral.config import load_config
-from coral.env import QUANTITY, REASONS
-from coral.metrics import summarize
-from coral.reward import EXTRA
-from coral.vec_env import CoralVecEnv
+from coral.sim.quantities import QUANTITY, REASONS
+from coral.evaluation.metrics import summarize
+from coral.rewards.stage_aware import EXTRA
+from coral.envs.vec_env import CoralVecEnv
 
 CFG = load_config()
 E2E = CFG.baselines.e2e

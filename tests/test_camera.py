@@ -9,7 +9,7 @@ import pytest
 
 import coral
 from coral import BatchEnv, World
-from coral.vec_env import CoralVecEnv
+from coral.envs.vec_env import CoralVecEnv
 
 from conftest import ProgressReward
 
@@ -108,7 +108,7 @@ def test_vec_env_passthroughs(world: World) -> None:
 
 
 def test_single_env_camera_follows_the_returned_observation(world: World) -> None:
-    from coral.env import CoralEnv
+    from coral.envs.gym_env import CoralEnv
 
     env = CoralEnv(reward_fn=ProgressReward(), world=world, config={**CAMERA, **SHORT}, seed=4)
     env.reset(seed=4)

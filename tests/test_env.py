@@ -12,8 +12,8 @@ from conftest import ProgressReward
 
 import coral
 from coral import CoralEnv, World
-from coral.env import QUANTITY
-from coral.vec_env import CoralVecEnv
+from coral.sim.quantities import QUANTITY
+from coral.envs.vec_env import CoralVecEnv
 
 
 def autopilot_rollout(env: CoralVecEnv, steps: int) -> list[tuple]:

@@ -17,8 +17,8 @@ from conftest import ProgressReward
 import coral
 from coral import CoralEnv, EpisodeError, World
 from coral.config import load_config
-from coral.reward import StageAwareReward
-from coral.vec_env import CoralVecEnv
+from coral.rewards.stage_aware import StageAwareReward
+from coral.envs.vec_env import CoralVecEnv
 
 #: Short routes, evaluation mode (no training terminations), 200-step cap.
 SHORT = {"mode": "eval", "max_steps": 200}
@@ -178,7 +178,7 @@ def test_gym_make_works_bare_with_the_default_reward() -> None:
     assert obs.shape == (99,)
     inner = env.unwrapped
     assert isinstance(inner, CoralEnv) and isinstance(inner.reward_fn, StageAwareReward)
-    assert inner.reward_fn.stage == coral.env.DEFAULT_REWARD_STAGE
+    assert inner.reward_fn.stage == coral.rewards.base.DEFAULT_REWARD_STAGE
     _, r, *_ = env.step(np.array([0.0, 0.5, 0.0], dtype=np.float32))
     assert np.isfinite(r)
 

@@ -13,18 +13,10 @@ import pytest
 
 import coral
 from coral import World
-from coral.atomic import atomic_open, write_jsonl, write_text
+from coral.common.atomic import atomic_open, write_jsonl, write_text
 from coral.cli import main
-from coral.evaluate import (
-    eval_config,
-    evaluate,
-    load_episode_list,
-    load_stages,
-    sample_episode_list,
-    save_episode_list,
-    stage_params,
-)
-from coral.metrics import ResultError, fisher_exact_p, mean_ci, summarize
+from coral.evaluation.protocol import eval_config, evaluate, load_episode_list, load_stages, sample_episode_list, save_episode_list, stage_params
+from coral.evaluation.metrics import ResultError, fisher_exact_p, mean_ci, summarize
 
 
 def result(**kw: Any) -> dict[str, Any]:
@@ -299,7 +291,7 @@ def test_cli_eval_rerun_does_not_redo(tmp_path: Path, monkeypatch: pytest.Monkey
     res = out / "grid" / "results.jsonl"
     before = (res.read_bytes(), res.stat().st_mtime_ns)
     played: list[int] = []
-    import coral.eval_run as er
+    import coral.evaluation.runs as er
 
     real = er.evaluate
 
@@ -359,7 +351,7 @@ def test_cli_eval_model(tmp_path: Path, reward: Any) -> None:
     import torch
     from stable_baselines3 import PPO
 
-    from coral.vec_env import CoralVecEnv
+    from coral.envs.vec_env import CoralVecEnv
 
     env = CoralVecEnv(2, reward_fn=reward, town="grid", config={"lidar": {"n_bins": 32}})
     run = tmp_path / "run"

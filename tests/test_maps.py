@@ -9,7 +9,7 @@ import pytest
 
 import coral
 from coral.cli import main
-from coral.maps import load_world
+from coral.sim.maps import load_world
 
 CARLA = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "carla"
 needs_maps = pytest.mark.skipif(not CARLA.is_dir(), reason=f"shared CARLA maps not found at {CARLA}")

@@ -11,8 +11,10 @@ from PIL import Image
 
 from coral import World
 from coral.cli import main
-from coral.evaluate import evaluate, sample_episode_list, save_episode_list
-from coral.render import ROAD, VEHICLE, Painter, record_episode, render_map
+from coral.evaluation.protocol import evaluate, sample_episode_list, save_episode_list
+from coral.envs.topdown import ROAD, VEHICLE
+from coral.viz.replay import record_episode, render_map
+from coral.envs.topdown import Painter
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +92,8 @@ def test_render_map(tmp_path: Path) -> None:
 
 
 def test_map_layer_draws_every_shape() -> None:
-    from coral.render import OBSTACLE, MapLayer, View
+    from coral.envs.topdown import OBSTACLE
+    from coral.envs.topdown import MapLayer, View
 
     g = {
         "lanes": [{"type": "driving", "left": [(-20, 2), (20, 2)], "right": [(-20, -2), (20, -2)],

@@ -13,8 +13,8 @@ import pytest
 
 import coral
 from coral.cli import main
-from coral.metrics import fisher_exact_p, mean_ci, summarize
-from coral.report import build_report, read_stage_evals, read_run
+from coral.evaluation.metrics import fisher_exact_p, mean_ci, summarize
+from coral.evaluation.report import build_report, read_stage_evals, read_run
 
 
 def result(success: bool, steps: int = 100, **kw: Any) -> dict[str, Any]:
@@ -245,8 +245,8 @@ def test_learning_curves(tmp_path: Path) -> None:
 
 def test_stage_evals_written_by_training_feed_the_report(tmp_path: Path) -> None:
     from coral import World
-    from coral.evaluate import load_stages
-    from coral.stage_evals import record_stage_eval, stage_eval_path
+    from coral.evaluation.protocol import load_stages
+    from coral.evaluation.stage_evals import record_stage_eval, stage_eval_path
 
     run = make_run(tmp_path / "run", run_json())
     world = World.town("grid", 0)

@@ -14,9 +14,11 @@ from coral import BatchEnv, World
 from coral import vae as vae_mod
 from coral.cli import main
 from coral.config import ConfigError, load_config
-from coral.env import QUANTITY, ObservationLayout
-from coral.systems import AUX, LATENT, LatentObserver, aux_scales, env_extra, lidar_bins, load_model_system
-from coral.train import RunSpec, env_config, train
+from coral.sim.quantities import QUANTITY
+from coral.sim.layout import ObservationLayout
+from coral.systems import get_system
+from coral.systems.models import load_model_system
+from coral.training.train import RunSpec, env_config, train
 from coral.vae import ConvVae, VaeParams, train_vae
 
 CFG = load_config()
@@ -43,12 +45,12 @@ def baseline_env(world: World, system: str, n: int = 4) -> BatchEnv:
 
 @pytest.mark.parametrize("system", ["e2e_ppo", "curla_ppo"])
 def test_baseline_observation_is_latent_aux_and_route_only(world: World, system: str) -> None:
-    assert lidar_bins(system, 64) == 0
+    assert get_system(system).lidar_bins(CFG) == 0
     sim = baseline_env(world, system)
     layout = ObservationLayout.for_bins(0)
-    obs_obs = LatentObserver(system, tiny_vae(LATENT[system]), layout, aux_scales(system, CFG))
+    obs_obs = get_system(system).observer(CFG, layout, tiny_vae(get_system(system).latent_dim))
     route = layout.stream("route")
-    assert obs_obs.dim == LATENT[system] + len(AUX[system]) + (route.stop - route.start)
+    assert obs_obs.dim == get_system(system).latent_dim + len(get_system(system).aux) + (route.stop - route.start)
     assert obs_obs.dim == {"e2e_ppo": 95 + 5 + 26, "curla_ppo": 64 + 3 + 26}[system]
     # The simulator vector of a baseline env has no LiDAR bins; the rules
     # stream is left out of the observation.
@@ -57,15 +59,15 @@ def test_baseline_observation_is_latent_aux_and_route_only(world: World, system:
         sim.step(np.ascontiguousarray(sim.autopilot_actions()))
     o = obs_obs(sim)
     assert o.shape == (4, obs_obs.dim) and o.dtype == np.float32 and np.isfinite(o).all()
-    lat = LATENT[system]
+    lat = get_system(system).latent_dim
     np.testing.assert_allclose(o[:, :lat], vae_mod.encode(obs_obs.vae, sim.camera()), rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(o[:, lat + len(AUX[system]):], sim.obs()[:, route])
+    np.testing.assert_array_equal(o[:, lat + len(get_system(system).aux):], sim.obs()[:, route])
     rules = [f for f in layout.fields if f["stream"] == "rules"]
     assert rules and all(f["offset"] >= route.stop or f["offset"] + f["count"] <= route.start for f in rules)
     # Auxiliary state against the step's quantities.
     q = sim.quantities()
-    aux = o[:, lat:lat + len(AUX[system])]
-    speed_col = AUX[system].index("speed_mps")
+    aux = o[:, lat:lat + len(get_system(system).aux)]
+    speed_col = get_system(system).aux.index("speed_mps")
     np.testing.assert_allclose(aux[:, speed_col], q[:, QUANTITY["speed"]], rtol=1e-4, atol=1e-4)
     if system == "e2e_ppo":
         e = CFG.baselines.e2e
@@ -76,22 +78,22 @@ def test_baseline_observation_is_latent_aux_and_route_only(world: World, system:
 
 def test_lidar_config_is_refused_for_the_baselines() -> None:
     with pytest.raises(Exception, match="without LiDAR"):
-        LatentObserver("curla_ppo", tiny_vae(64), ObservationLayout.for_bins(64))
+        get_system("curla_ppo").observer(CFG, ObservationLayout.for_bins(64), tiny_vae(64))
 
 
 def test_e2e_env_adds_its_own_episode_ends() -> None:
-    extra = env_extra("e2e_ppo", CFG)
+    extra = get_system("e2e_ppo").env_config(CFG)
     assert extra["camera"]["enabled"] and extra["lane_departure_m"] == 3.0
-    assert "lane_departure_m" not in env_extra("curla_ppo", CFG) and env_extra("coral", CFG) == {}
-    assert env_extra("curla_ppo", CFG)["stopped_steps"] == 100 and "stopped_steps" not in extra
+    assert "lane_departure_m" not in get_system("curla_ppo").env_config(CFG) and get_system("coral").env_config(CFG) == {}
+    assert get_system("curla_ppo").env_config(CFG)["stopped_steps"] == 100 and "stopped_steps" not in extra
 
 
 def test_coral_speed_limit_end_is_off_in_the_paper_config_and_ends_episodes_when_on(world: World) -> None:
-    from coral.env import REASONS
+    from coral.sim.quantities import REASONS
 
     assert CFG.train.overspeed_end_mps == 0.0
     tuned = load_config(ROOT / "configs" / "coral-speedlimit.toml")
-    assert env_extra("coral", tuned) == {"overspeed_mps": 10.0}
+    assert get_system("coral").env_config(tuned) == {"overspeed_mps": 10.0}
     # The autopilot's steering at full throttle: the episode ends for speed
     # at the first step above 10 m/s, and not before.
     sim = BatchEnv(world, 1, json.dumps(env_config(tuned, tuned.stage[4])), seed=3, threads=1)
@@ -112,7 +114,7 @@ def test_coral_speed_limit_end_is_off_in_the_paper_config_and_ends_episodes_when
 def test_coral_speed_governor_is_off_in_the_paper_config_and_caps_the_vehicle_when_on(world: World) -> None:
     assert CFG.train.speed_governor_mps == 0.0
     tuned = load_config(ROOT / "configs" / "coral-governor.toml")
-    assert env_extra("coral", tuned) == {"vehicle": {"max_speed_mps": 10.0}}
+    assert get_system("coral").env_config(tuned) == {"vehicle": {"max_speed_mps": 10.0}}
     sims = {name: BatchEnv(world, 1, json.dumps(env_config(c, c.stage[4])), seed=3, threads=1)
             for name, c in (("paper", CFG), ("governor", tuned))}
     top = {}
@@ -131,7 +133,7 @@ def test_coral_speed_governor_is_off_in_the_paper_config_and_caps_the_vehicle_wh
 
 
 def test_curla_env_ends_an_episode_after_five_seconds_at_a_standstill(world: World) -> None:
-    from coral.env import REASONS
+    from coral.sim.quantities import REASONS
 
     sim = baseline_env(world, "curla_ppo", n=2)
     for k in range(1, 200):
@@ -162,7 +164,7 @@ def test_a_fresh_episode_starts_on_its_lane_centre(world: World) -> None:
 @pytest.mark.parametrize("system", ["curla_ppo"])
 def test_baseline_trains_saves_and_evaluates(world: World, system: str, tmp_path: Path) -> None:
     frames = np.random.default_rng(0).integers(0, len(vae_mod.camera_classes()), (30, 80, 160), dtype=np.uint8)
-    res = train_vae(frames, VaeParams(latent_dim=LATENT[system], max_epochs=1, batch_size=10), tmp_path / "vae",
+    res = train_vae(frames, VaeParams(latent_dim=get_system(system).latent_dim, max_epochs=1, batch_size=10), tmp_path / "vae",
                     progress=False)
     cfg = load_config(overrides={"train.stage_eval_episodes": 1, "train.episode_step_limit": 60,
                                  "train.checkpoint_every_steps": 0})
@@ -197,7 +199,7 @@ def _drive_through_reds(world: World, stage: dict, n: int = 16, steps: int = 150
     """The autopilot's steering at a cruise throttle and no brake, so the
     cars run the reds they meet: (red lights run, names of the reasons
     episodes ended with)."""
-    from coral.env import REASONS
+    from coral.sim.quantities import REASONS
 
     sim = BatchEnv(world, n, json.dumps(env_config(CFG, stage)), seed=5, threads=1)
     runs, ended = 0, []
@@ -213,7 +215,7 @@ def _drive_through_reds(world: World, stage: dict, n: int = 16, steps: int = 150
 
 
 def test_red_light_end_is_off_in_the_paper_config_and_ends_training_episodes_from_stage_2_when_on() -> None:
-    from coral.curriculum import Curriculum
+    from coral.training.curriculum import Curriculum
 
     assert CFG.train.red_light_end is False
     tuned = load_config(ROOT / "configs" / "coral-redlight.toml")
@@ -234,8 +236,8 @@ def test_red_light_end_is_off_in_the_paper_config_and_ends_training_episodes_fro
     runs, ended = _drive_through_reds(town, paper.stage_params[4])
     assert runs > 0 and "red_light" not in ended
     # The reward of that end is reward.terminal.red_light (R_crash's value).
-    from coral.env import REASONS
-    from coral.reward import StageAwareReward
+    from coral.sim.quantities import REASONS
+    from coral.rewards.stage_aware import StageAwareReward
 
     code = next(c for c, name in REASONS.items() if name == "red_light")
     r = StageAwareReward(tuned.reward, stage=4)

@@ -12,7 +12,7 @@ import pytest
 
 from coral.cli import main
 from coral.config import load_config
-from coral.train import RunSpec, train
+from coral.training.train import RunSpec, train
 
 TINY = {
     "train.stage_eval_episodes": 2,

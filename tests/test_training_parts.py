@@ -11,9 +11,9 @@ import pytest
 import coral
 from coral._sim import ConfigError
 from coral.config import load_config
-from coral.curriculum import Curriculum
-from coral.env import QUANTITY, REASONS
-from coral.reward import StageAwareReward
+from coral.training.curriculum import Curriculum
+from coral.sim.quantities import QUANTITY, REASONS
+from coral.rewards.stage_aware import StageAwareReward
 
 CFG = load_config()
 GOAL = next(c for c, n in REASONS.items() if n == "goal")
@@ -239,8 +239,8 @@ def test_policy_layer_shapes() -> None:
     import torch
     from stable_baselines3 import PPO
 
-    from coral.policy import policy_kwargs
-    from coral.vec_env import CoralVecEnv
+    from coral.systems.multistream import policy_kwargs
+    from coral.envs.vec_env import CoralVecEnv
     from conftest import ProgressReward
 
     for bins, fused in ((64, 192), (0, 128), (128, 192)):
@@ -326,7 +326,7 @@ def test_a_config_with_a_base_states_only_its_change(tmp_path) -> None:
 
 
 def test_stage_evaluations_scale_with_a_short_budget() -> None:
-    from coral.train import stage_eval_episodes
+    from coral.training.callbacks import stage_eval_episodes
 
     cfg = load_config()
     assert stage_eval_episodes(cfg, 500_000) == 10, "the paper's budget: the paper's 10"

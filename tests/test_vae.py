@@ -390,7 +390,7 @@ def test_noise_process_has_the_drawn_spread() -> None:
 def test_noisy_autopilot_drives_off_centre_at_varied_speeds(world: World) -> None:
     """On the real simulator: the noise spreads the lateral deviation well
     beyond the clean autopilot's and the caps spread the speeds."""
-    from coral.env import QUANTITY
+    from coral.sim.quantities import QUANTITY
 
     def drive(noise: DrivingNoise | None) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         env = BatchEnv(world, 8, "{}", seed=4, threads=1)

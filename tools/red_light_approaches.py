@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coral import BatchEnv
-from coral.env import QUANTITY
-from coral.evaluate import eval_config, load_episode_list
-from coral.maps import load_world
-from coral.models import load_policy
+from coral.sim.quantities import QUANTITY
+from coral.evaluation.protocol import eval_config, load_episode_list
+from coral.sim.maps import load_world
+from coral.systems.models import load_policy
 
 
 @dataclass

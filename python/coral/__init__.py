@@ -1,8 +1,22 @@
 """coral: CORAL (curriculum-optimized reward adaptation for LiDAR-based
 goal-directed urban driving) on a fast Rust driving simulator.
 
-The compiled core lives in :mod:`coral._sim`; this package re-exports its
-public names.
+The package is laid out like the pipeline, each stage a subpackage that
+imports only from the stages before it::
+
+    _sim, config, common   the compiled core, typed config (configs/), helpers
+    sim                    worlds, per-step quantities, observation layout
+    rewards                the stage-aware reward and the baselines' rewards
+    envs                   CoralEnv (gymnasium), CoralVecEnv (SB3), top-down view
+    vae                    the camera baselines' frozen encoder
+    systems                CORAL, E2E PPO, CuRLA-inspired PPO; saved models
+    export                 trained policies to ONNX, and playing them
+    evaluation             protocol, metrics, eval runs, stage evals, reports
+    training               curriculum, PPO run and callback
+    viz                    replays as pictures
+    cli                    the `coral` command
+
+This module re-exports the core's public names and the envs.
 """
 
 import os as _os
@@ -35,6 +49,7 @@ __all__ = [
     "N_QUANTITIES",
     "BatchEnv",
     "CoralEnv",
+    "CoralVecEnv",
     "ObservationLayout",
     "RewardFn",
     "ConfigError",
@@ -58,9 +73,17 @@ __all__ = [
 #: ``BatchEnv.camera()`` frames.
 CAMERA_CLASSES: tuple[str, ...] = tuple(camera_classes())
 
-from coral.env import CoralEnv, ObservationLayout, RewardFn, register_envs
+from coral.envs import CoralEnv, CoralVecEnv, register_envs
+from coral.rewards.base import RewardFn
+from coral.sim.layout import ObservationLayout
 
 register_envs()
+
+# coral 0.1's flat module paths (coral.env, coral.train, ...) keep working
+# for one release, with a DeprecationWarning naming the new place.
+from coral import _compat as _compat
+
+_compat.install()
 
 # Thread pools do not survive fork(): a child process must not wait on
 # workers that only exist in its parent.

@@ -8,15 +8,25 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from coral._sim import DEFAULT_PRESET, CoralError, town_presets
+from coral._sim import DEFAULT_PRESET, ConfigError, CoralError, town_presets
 from coral.systems import SYSTEMS
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from coral.autopilot import demo
+    from coral.evaluation.autopilot import demo
 
     demo(args.town, args.town_seed, args.episodes, args.envs, args.seed)
     return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
 
 
 def _parse_override(text: str) -> tuple[str, object]:
@@ -48,7 +58,7 @@ def default_run_dir(system: str, config: str | None, map_spec: str, seed: int) -
 
 def _train(args: argparse.Namespace) -> int:
     from coral.config import load_config
-    from coral.train import RunSpec, train
+    from coral.training.train import RunSpec, train
 
     cfg = load_config(args.config, dict(args.set or []))
     out = Path(args.out) if args.out else default_run_dir(args.system, args.config, args.map, args.seed)
@@ -84,7 +94,7 @@ def model_lidar_bins(model_dir: Path, run_json: Path | None) -> int:
             return bins
     from stable_baselines3.common.save_util import load_from_zip_file
 
-    from coral.models import MODEL_FILE
+    from coral.systems.models import MODEL_FILE
 
     data, _, _ = load_from_zip_file(model_dir / MODEL_FILE, load_data=True, device="cpu")
     space = (data or {}).get("observation_space")
@@ -102,7 +112,7 @@ def _policy(args: argparse.Namespace) -> tuple[Any, str, Path | None, Path | Non
         return "random", "random", None, None, None
     import torch
 
-    from coral.models import load_policy, resolve_model_dir
+    from coral.systems.models import load_policy, resolve_model_dir
 
     # A small MLP on a batch of at most --envs rows runs fastest on one
     # thread; more would compete with the simulator's stepping threads.
@@ -124,7 +134,7 @@ def _add_policy_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _stage(args: argparse.Namespace) -> dict[str, Any]:
-    from coral.evaluate import stage_params
+    from coral.evaluation.protocol import stage_params
 
     return stage_params(args.stage, args.config)
 
@@ -133,8 +143,8 @@ def _stage(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from coral.eval_run import EvalRequest, map_spec_of_world_name, run_eval
-    from coral.evaluate import episode_info, load_episode_list
+    from coral.evaluation.runs import EvalRequest, map_spec_of_world_name, run_eval
+    from coral.evaluation.protocol import episode_info, load_episode_list
 
     stage = _stage(args)
     maps = [m.strip() for m in args.maps.split(",") if m.strip()] if args.maps else []
@@ -160,7 +170,7 @@ def _eval(args: argparse.Namespace) -> int:
         run_json=run_json, quiet=args.quiet)
     summary = run_eval(req)
     if not args.quiet:
-        from coral.eval_run import cross_town_table
+        from coral.evaluation.runs import cross_town_table
 
         print(cross_town_table(summary).to_markdown("#"))
         print(f"wrote {req.out / 'summary.md'}, summary.csv, summary.json and <map>/results.jsonl")
@@ -171,7 +181,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from coral.report import build_report
+    from coral.evaluation.report import build_report
 
     written = build_report(args.sources, Path(args.out), factorial=args.factorial or [], lidar=args.lidar or [],
                            config=args.config)
@@ -184,9 +194,9 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _render(args: argparse.Namespace) -> int:
-    from coral.evaluate import episode_info, load_episode_list
-    from coral.maps import load_world
-    from coral.render import render_episode
+    from coral.evaluation.protocol import episode_info, load_episode_list
+    from coral.sim.maps import load_world
+    from coral.viz.replay import render_episode
 
     if args.episode:
         try:
@@ -204,7 +214,7 @@ def _render(args: argparse.Namespace) -> int:
         what = f"{args.episodes} #{args.index}"
     map_arg = args.map
     if map_arg is None:
-        from coral.eval_run import map_spec_of_world_name
+        from coral.evaluation.runs import map_spec_of_world_name
 
         world_name = episode_info(spec)["map"]
         map_arg = map_spec_of_world_name(world_name)
@@ -223,7 +233,7 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _map_info(args: argparse.Namespace) -> int:
-    from coral.maps import load_world
+    from coral.sim.maps import load_world
 
     w = load_world(args.map)
     info = w.info()
@@ -239,11 +249,19 @@ def _map_info(args: argparse.Namespace) -> int:
 
 
 def _map_render(args: argparse.Namespace) -> int:
-    from coral.maps import load_world
-    from coral.render import render_map
+    from coral.sim.maps import load_world
+    from coral.viz.replay import render_map
 
-    render_map(load_world(args.map), Path(args.out))
-    print(f"wrote {args.out}")
+    out = args.out
+    if args.legacy_out is not None:
+        if out is not None:
+            raise ConfigError("coral map render: give the output once, as --out PNG")
+        print("[coral] `coral map render MAP OUT` is deprecated: use `coral map render MAP --out OUT`", file=sys.stderr)
+        out = args.legacy_out
+    if out is None:
+        raise ConfigError("coral map render: --out PNG is required")
+    render_map(load_world(args.map), Path(out))
+    print(f"wrote {out}")
     return 0
 
 
@@ -359,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a CORAL policy (PPO, stage-aware reward, five-stage curriculum)")
     t.add_argument("--config", default=None, help="TOML config (default: configs/coral.toml, the paper's)")
     t.add_argument("--map", default=DEFAULT_PRESET, help="built-in town (name or name:seed) or .xodr path")
-    t.add_argument("--steps", type=int, default=None, help="total environment steps (default: config, 500k)")
+    t.add_argument("--steps", type=_positive_int, default=None, help="total environment steps (default: config, 500k)")
     t.add_argument("--seed", type=int, default=0, help="training seed")
     t.add_argument("--envs", type=int, default=None, help="parallel environments (must divide 2048)")
     t.add_argument("--out", default=None, help="run directory (default: runs/<system>-<map>-seed<seed>; a config "
@@ -381,7 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
     mi.set_defaults(func=_map_info)
     mr = msub.add_parser("render", help="top-down picture of lanes, sidewalks, marks, lights and obstacles")
     mr.add_argument("map", help="built-in town (name or name:seed) or .xodr path")
-    mr.add_argument("out", help="output PNG")
+    mr.add_argument("--out", default=None, help="output PNG")
+    # coral 0.1 took the output as a second positional argument.
+    mr.add_argument("legacy_out", nargs="?", default=None, help=argparse.SUPPRESS)
     mr.set_defaults(func=_map_render)
 
     e = sub.add_parser(
@@ -454,7 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from coral.metrics import ResultError
+    from coral.evaluation.metrics import ResultError
 
     args = build_parser().parse_args(argv)
     try:

@@ -166,7 +166,7 @@ class Train:
 @dataclass(frozen=True)
 class E2EBaseline:
     """E2E PPO's lane-centred reward and its own episode ends
-    (:class:`coral.baseline_rewards.E2EReward`)."""
+    (:class:`coral.rewards.baselines.E2EReward`)."""
 
     speed_low_mps: float
     speed_high_mps: float
@@ -182,7 +182,7 @@ class E2EBaseline:
 
 @dataclass(frozen=True)
 class CuRLABaseline:
-    """CuRLA's reward (:class:`coral.baseline_rewards.CuRLAReward`)."""
+    """CuRLA's reward (:class:`coral.rewards.baselines.CuRLAReward`)."""
 
     speed_min_mps: float
     speed_target_mps: float

@@ -77,7 +77,7 @@ from torch import nn
 
 from coral import _sim
 from coral._sim import BatchEnv, ConfigError, CoralError, InputError, World, default_config
-from coral.atomic import atomic_path, write_text
+from coral.common.atomic import atomic_path, write_text
 
 #: Camera image size the baselines use (Carla-ppo's camera, 160 x 80).
 IMAGE_HEIGHT_PX = 80
@@ -555,7 +555,7 @@ def collect_frames(
         raise CoralError("the compiled simulator (coral._sim) has no camera (BatchEnv.camera); rebuild it from a "
                          "source tree with the semantic camera")
     if isinstance(world_or_town, str):
-        from coral.maps import load_world
+        from coral.sim.maps import load_world
 
         world, map_spec = load_world(world_or_town), world_or_town
     else:
@@ -575,7 +575,7 @@ def collect_frames(
     rng = np.random.default_rng(seed)
     driver = NoisyAutopilot(n_envs, float(vehicle["dt_s"]), rng, noise, float(vehicle["max_brake_decel_mps2"]))
 
-    from coral.env import QUANTITY
+    from coral.sim.quantities import QUANTITY
 
     q_speed, q_lat, q_head = QUANTITY["speed"], QUANTITY["lateral_deviation"], QUANTITY["heading_error"]
     frames: list[npt.NDArray[np.uint8]] = []

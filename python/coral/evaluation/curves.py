@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from coral._sim import ConfigError
-from coral.atomic import atomic_path
+from coral.common.atomic import atomic_path
 
 #: Panels: column -> (y label, scale to apply when values are fractions).
 PANELS = {

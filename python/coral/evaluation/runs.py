@@ -10,7 +10,7 @@ Layout of an evaluation directory ``DIR`` (all files written atomically)::
     DIR/<map>/episodes.jsonl   the episode list played (JSON Lines; replay it
                                with --episodes)
     DIR/<map>/results.jsonl    one result per episode, sorted by index
-    DIR/summary.json           settings + per-map metrics (coral.metrics)
+    DIR/summary.json           settings + per-map metrics (coral.evaluation.metrics)
     DIR/summary.csv, summary.md  the cross-town table
 
 A rerun over an existing DIR reads ``results.jsonl`` and plays only the
@@ -31,13 +31,13 @@ from typing import Any, Sequence
 
 from coral import __version__
 from coral._sim import ConfigError, EpisodeError, World, town_presets
-from coral.atomic import write_bytes, write_json, write_jsonl, write_text
-from coral.env import REASONS
-from coral.evaluate import Policy, episode_info, evaluate, load_episode_list, save_episode_list, sample_episode_list
-from coral.maps import load_world
-from coral.metrics import COLUMNS, summarize
-from coral.progress import Progress
-from coral.tables import Column, Table
+from coral.common.atomic import write_bytes, write_json, write_jsonl, write_text
+from coral.sim.quantities import REASONS
+from coral.evaluation.protocol import Policy, episode_info, evaluate, load_episode_list, save_episode_list, sample_episode_list
+from coral.sim.maps import load_world
+from coral.evaluation.metrics import COLUMNS, summarize
+from coral.common.progress import Progress
+from coral.evaluation.tables import Column, Table
 
 EVAL_FILE = "eval.json"
 SUMMARY_FILE = "summary.json"

@@ -10,9 +10,11 @@ import numpy as np
 import numpy.typing as npt
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-from coral._sim import BatchEnv, ConfigError, InputError, World
-from coral.env import (TRUNCATED, ObservationLayout, RewardArg, _config_json, _lidar_bins, _world, action_space,
-                       check_render_mode, claim_reward, list_used_up, release_reward)
+from coral._sim import ConfigError, InputError, World
+from coral.sim.quantities import TRUNCATED
+from coral.sim.layout import action_space
+from coral.rewards.base import RewardArg, release_reward
+from coral.envs.gym_env import build, list_used_up
 
 
 class CoralVecEnv(VecEnv):
@@ -30,10 +32,10 @@ class CoralVecEnv(VecEnv):
     :param town: a built-in town preset (default ``coral.DEFAULT_PRESET``)
         generated from ``town_seed``, or a path to an OpenDRIVE .xodr file.
     :param reward_fn: turns per-step quantities into rewards
-        (:class:`coral.env.RewardFn`); this VecEnv then owns it (one reward
+        (:class:`coral.rewards.base.RewardFn`); this VecEnv then owns it (one reward
         object cannot serve two envs). A zero-argument factory of one is
         called once; None gives the paper's reward at Stage 4
-        (:func:`coral.env.default_reward`).
+        (:func:`coral.rewards.base.default_reward`).
     :param config: environment config (dict or JSON; unknown keys rejected),
         see ``coral.default_config()``.
     :param seed: base seed; env i samples its episodes from seed + i.
@@ -74,23 +76,12 @@ class CoralVecEnv(VecEnv):
     ) -> None:
         if render_mode == "human":
             raise ValueError("CoralVecEnv renders render_mode='rgb_array' only; show its frames yourself")
-        check_render_mode(render_mode)
-        self.world = _world(world, town, town_seed)
-        cfg = _config_json(config)
-        self.sim = BatchEnv(self.world, n_envs, cfg, seed=seed, threads=threads,
-                            episodes=list(episodes) if episodes is not None else None, loop=loop)
-        self.layout = ObservationLayout.for_bins(_lidar_bins(cfg))
-        self.reward_fn = claim_reward(reward_fn, self)
+        b = build(self, n_envs, reward_fn, world, town, town_seed, config, seed, threads, episodes, loop,
+                  render_mode, render_size_px)
+        self.world, self.sim, self.layout, self.reward_fn, self._view = b.world, b.sim, b.layout, b.reward, b.view
         self.render_mode = render_mode
         # A list played once can leave envs idle; their rewards are zeroed.
         self._n_listed = len(episodes) if episodes is not None and not loop else 0
-        self._view: Any = None
-        if render_mode is not None:
-            from coral.render import LiveView
-
-            self._view = LiveView(self.world, cfg, n_envs, size_px=render_size_px)
-            for i in range(n_envs):
-                self._view.start(self.sim, i)
         self._base_seed = seed
         self._actions = np.zeros((n_envs, 3), dtype=np.float32)
         self._env_indices = range(n_envs)

@@ -8,6 +8,8 @@ from typing import Any, Callable
 import numpy as np
 import numpy.typing as npt
 
+from coral.systems.base import ModelSystem, read_system_doc
+
 #: Maps a batch of observations (n, obs_dim) to deterministic actions (n, 3).
 PolicyFn = Callable[[npt.NDArray[np.float32]], npt.NDArray[np.float32]]
 
@@ -32,7 +34,7 @@ class LoadedPolicy:
     Calling it maps observations ``(n, obs_dim)`` to actions ``(n, 3)``.
     ``observer`` builds those observations from a batch env (``None``: the
     simulator's vector, CORAL) and ``env_config`` holds the env keys the
-    model's system needs (see :mod:`coral.systems`); :func:`coral.evaluate.
+    model's system needs (see :mod:`coral.systems`); :func:`coral.evaluation.protocol.
     evaluate` and ``coral render`` use both.
     """
 
@@ -59,8 +61,6 @@ def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:
 
     from stable_baselines3 import PPO
 
-    from coral.systems import load_model_system
-
     d = resolve_model_dir(path)
     model = PPO.load(d / MODEL_FILE, device=device)
     norm = None
@@ -69,3 +69,15 @@ def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:
             norm = pickle.load(f)
         norm.training = False
     return LoadedPolicy(model, norm, load_model_system(d))
+
+
+def load_model_system(model_dir: Path) -> ModelSystem:
+    """How to play the model in ``model_dir``, from its ``system.json`` (a
+    directory without one holds a CORAL model saved before the baselines
+    existed)."""
+    from coral.systems import get_system
+
+    doc = read_system_doc(model_dir)
+    if doc is None:
+        return ModelSystem("coral", None, {}, None)
+    return get_system(str(doc.get("system"))).played(model_dir, doc)

@@ -1,5 +1,5 @@
 """The rewards of the paper's two PPO baselines ("Baseline methods"),
-vectorised over environments like :class:`coral.reward.StageAwareReward`.
+vectorised over environments like :class:`coral.rewards.StageAwareReward`.
 
 Both score the car against the centre of the lane it is on (the
 simulator's ``lane_offset`` and ``lane_heading_error``), not against the
@@ -31,7 +31,7 @@ collision always ends it, so the penalty is added to that terminal step.
 
 Terms are kept by name: ``terms`` lists the reward's components, and
 ``last_terms`` holds this step's values of each component plus
-``terminal`` and ``total`` (:data:`coral.reward.EXTRA`), ``finished_terms``
+``terminal`` and ``total`` (:data:`coral.rewards.stage_aware.EXTRA`), ``finished_terms``
 their sums over each episode that just ended — what ``coral train`` logs.
 The factor terms (``speed``, ``centring``, ``angle``) are the raw factors
 of every step, terminal ones included, for diagnosis; ``shaped`` is what
@@ -48,8 +48,8 @@ import numpy.typing as npt
 
 from coral._sim import default_config
 from coral.config import N_STAGES, CuRLABaseline, E2EBaseline
-from coral.env import QUANTITY, REASONS
-from coral.reward import EXTRA
+from coral.sim.quantities import QUANTITY, REASONS
+from coral.rewards.stage_aware import EXTRA
 
 F = npt.NDArray[np.float64]
 Q32 = npt.NDArray[np.float32]
@@ -121,7 +121,7 @@ class _LaneReward:
 
     def set_stage(self, stage: int, rule_ramp: float = 1.0) -> None:
         """Curriculum stage from the next step on. ``rule_ramp`` is accepted
-        for :class:`coral.reward.StageAwareReward`'s signature and unused:
+        for :class:`coral.rewards.StageAwareReward`'s signature and unused:
         the baselines have no rule-compliance term."""
         if not 0 <= stage < N_STAGES:
             raise ValueError(f"stage {stage} out of range 0..{N_STAGES - 1}")
@@ -151,7 +151,7 @@ class _LaneReward:
 
 
 class E2EReward(_LaneReward):
-    """E2E PPO's reward as a :class:`coral.env.RewardFn` (fixed across
+    """E2E PPO's reward as a :class:`coral.rewards.base.RewardFn` (fixed across
     stages: :meth:`set_stage` only records the stage)."""
 
     terms = ("speed", "centring", "angle", "shaped")
@@ -175,7 +175,7 @@ class E2EReward(_LaneReward):
 
 
 class CuRLAReward(_LaneReward):
-    """CuRLA's reward as a :class:`coral.env.RewardFn`.
+    """CuRLA's reward as a :class:`coral.rewards.base.RewardFn`.
 
     ``mass_kg`` (collision impulse = mass x speed) and ``dt_s`` (the jerk's
     step) default to the simulator's vehicle (``coral.default_config()``),

@@ -3,9 +3,9 @@ statistics its tables use (Fisher's exact test, mean and 95 % CI over seeds).
 
 A *result* is one finished episode: the simulator's episode summary
 (``BatchEnv.summaries()``), optionally with ``index``, ``map`` and
-``episode_seed`` added by :func:`coral.evaluate.evaluate`. The keys used here:
+``episode_seed`` added by :func:`coral.evaluation.protocol.evaluate`. The keys used here:
 
-* ``reason`` (str): why the episode ended (``coral.env.REASONS`` values);
+* ``reason`` (str): why the episode ended (``coral.sim.quantities.REASONS`` values);
 * ``steps`` (int): simulation steps taken (20 Hz);
 * ``success``, ``collision`` (bool);
 * ``route_completion`` (float in [0, 1]): ``clip(1 - d_final/d0, 0, 1)``;
@@ -42,7 +42,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
-from coral.env import REASONS
+from coral.sim.quantities import REASONS
 
 #: Keys every result must have for :func:`summarize`.
 REQUIRED_KEYS = (

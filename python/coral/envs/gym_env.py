@@ -1,6 +1,6 @@
 """Gymnasium environments over the Rust batch env.
 
-* :class:`coral.vec_env.CoralVecEnv` — a stable-baselines3 ``VecEnv`` of N
+* :class:`coral.envs.CoralVecEnv` — a stable-baselines3 ``VecEnv`` of N
   environments stepped in parallel in Rust (what PPO trains on).
 * :class:`CoralEnv` — a single ``gymnasium.Env``, registered as
   ``coral/Grid-v0``, ``coral/Compact-v0``, ``coral/Suburb-v0`` (one per
@@ -17,116 +17,17 @@ from __future__ import annotations
 import json
 import os
 import sys
-import weakref
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Protocol, Sequence, Union, runtime_checkable
+from typing import Any, Mapping, Sequence
 
 import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
-from coral._sim import (DEFAULT_PRESET, BatchEnv, EpisodeError, InputError, World, observation_layout, quantity_names,
-                        termination_reasons)
-
-#: Steer in [-1, 1], throttle and brake in [0, 1] (the paper's action space).
-ACTION_LOW = np.array([-1.0, 0.0, 0.0], dtype=np.float32)
-ACTION_HIGH = np.array([1.0, 1.0, 1.0], dtype=np.float32)
-
-#: Column of each per-step quantity in ``BatchEnv.quantities()``.
-QUANTITY = {name: i for i, name in enumerate(quantity_names())}
-
-#: Termination reason code -> name.
-REASONS = dict(termination_reasons())
-
-#: Done codes written by the simulator.
-RUNNING, TERMINATED, TRUNCATED = 0, 1, 2
-
-
-@runtime_checkable
-class RewardFn(Protocol):
-    """Turns one step's per-env quantities into rewards.
-
-    Called once per batch step with ``quantities`` of shape
-    ``(n_envs, N_QUANTITIES)`` (columns in :data:`QUANTITY` order), the done
-    codes (0 running, 1 terminated, 2 truncated) and the termination reason
-    codes (:data:`REASONS`). Returns ``(n_envs,)`` float rewards. The arrays
-    are overwritten by the next step. Stateful rewards reset their state of
-    an env where its done code is non-zero (its next step starts a new
-    episode), and of all envs in :meth:`reset`.
-    """
-
-    def __call__(
-        self, quantities: npt.NDArray[np.float32], done: npt.NDArray[np.uint8], reasons: npt.NDArray[np.uint8]
-    ) -> npt.NDArray[np.float32]: ...
-
-    def reset(self, n_envs: int) -> None: ...
-
-
-#: What an env's ``reward_fn`` may be: a reward object (the env becomes its
-#: only user), a zero-argument factory returning one, or None for the
-#: default (:func:`default_reward`).
-RewardArg = Union[RewardFn, Callable[[], RewardFn], None]
-
-#: The stage whose weights the default reward uses: Stage 4, the paper's
-#: full task (100-150 m routes, every term weighted), which is also the
-#: route length of the simulator's default stage.
-DEFAULT_REWARD_STAGE = 4
-
-# reward object -> the env that uses it (weakly: a closed or collected env
-# frees its reward).
-_REWARD_OWNERS: "weakref.WeakKeyDictionary[Any, weakref.ReferenceType[Any]]" = weakref.WeakKeyDictionary()
-
-
-def default_reward(stage: int = DEFAULT_REWARD_STAGE) -> RewardFn:
-    """The paper's stage-aware reward (``configs/coral.toml``) at ``stage``."""
-    from coral.config import load_config
-    from coral.reward import StageAwareReward
-
-    return StageAwareReward(load_config().reward, stage)
-
-
-def claim_reward(reward_fn: RewardArg, owner: object) -> RewardFn:
-    """The reward function ``owner`` (an env) will use, made its own.
-
-    Rewards keep per-env state (idle counters, previous actions, episode
-    sums), so one object must not serve two envs: a reward object already
-    used by another live env is refused with :class:`ValueError`. A
-    zero-argument callable is called for a fresh reward; None gives
-    :func:`default_reward`."""
-    if reward_fn is None:
-        reward: Any = default_reward()
-    elif isinstance(reward_fn, RewardFn):
-        reward = reward_fn
-    elif callable(reward_fn):
-        reward = reward_fn()  # type: ignore[call-arg]
-        if not isinstance(reward, RewardFn):
-            raise TypeError(f"reward_fn factory returned {type(reward).__name__}, not a reward function "
-                            "(a callable with a reset(n_envs) method)")
-    else:
-        raise TypeError(f"reward_fn must be a reward function or a factory of one, got {type(reward_fn).__name__}")
-    try:
-        prev = _REWARD_OWNERS.get(reward)
-    except TypeError:  # not weak-referenceable: cannot be tracked, cannot be checked
-        return reward
-    other = prev() if prev is not None else None
-    if other is not None and other is not owner:
-        raise ValueError(
-            f"this {type(reward).__name__} already serves another env ({type(other).__name__}); rewards keep "
-            "per-env state, so give each env its own: reward_fn=lambda: StageAwareReward(cfg, stage), "
-            "copy.deepcopy(reward), or leave reward_fn out for the default")
-    _REWARD_OWNERS[reward] = weakref.ref(owner)
-    return reward
-
-
-def release_reward(reward: RewardFn, owner: object) -> None:
-    """Frees ``reward`` for another env once ``owner`` is closed."""
-    try:
-        prev = _REWARD_OWNERS.get(reward)
-        if prev is not None and prev() is owner:
-            del _REWARD_OWNERS[reward]
-    except TypeError:
-        pass
-
+from coral._sim import DEFAULT_PRESET, BatchEnv, EpisodeError, InputError, World
+from coral.rewards.base import RewardArg, RewardFn, claim_reward, release_reward
+from coral.sim.layout import ObservationLayout, action_space
+from coral.sim.quantities import QUANTITY, RUNNING, TRUNCATED
 
 def has_display() -> bool:
     """Whether a window can be opened (render_mode="human")."""
@@ -151,49 +52,6 @@ def list_used_up(n_entries: int) -> EpisodeError:
                         "reset(seed=...) plays it again from the start, or pass loop=True to replay it")
 
 
-@dataclass(frozen=True)
-class ObservationLayout:
-    """Where each field and stream of the observation vector lives."""
-
-    n_lidar: int
-    fields: tuple[dict[str, Any], ...]
-
-    @classmethod
-    def for_bins(cls, n_lidar: int) -> ObservationLayout:
-        return cls(n_lidar, tuple(observation_layout(n_lidar)))
-
-    @property
-    def dim(self) -> int:
-        return sum(int(f["count"]) for f in self.fields)
-
-    def field(self, name: str) -> slice:
-        for f in self.fields:
-            if f["name"] == name:
-                return slice(f["offset"], f["offset"] + f["count"])
-        raise KeyError(f"no observation field {name!r}; fields: {[f['name'] for f in self.fields]}")
-
-    def stream(self, name: str) -> slice:
-        """Slice of a stream: 'telemetry', 'route', 'rules' or 'lidar'."""
-        parts = [f for f in self.fields if f["stream"] == name]
-        if not parts:
-            raise KeyError(f"no observation stream {name!r}; streams: telemetry, route, rules, lidar")
-        return slice(parts[0]["offset"], parts[-1]["offset"] + parts[-1]["count"])
-
-    @property
-    def streams(self) -> dict[str, slice]:
-        names = ("telemetry", "route", "rules", "lidar")
-        return {n: self.stream(n) for n in names if any(f["stream"] == n and f["count"] > 0 for f in self.fields)}
-
-    def space(self) -> gym.spaces.Box:
-        lo = np.concatenate([np.full(f["count"], f["lo"], dtype=np.float32) for f in self.fields])
-        hi = np.concatenate([np.full(f["count"], f["hi"], dtype=np.float32) for f in self.fields])
-        return gym.spaces.Box(lo, hi, dtype=np.float32)
-
-
-def action_space() -> gym.spaces.Box:
-    return gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
-
-
 def _world(world: World | None, town: str | None, town_seed: int) -> World:
     """The world to run: a given one, or `town` — a built-in preset name
     (generated from `town_seed`), ``name:seed``, or a path to a .xodr file."""
@@ -204,7 +62,7 @@ def _world(world: World | None, town: str | None, town_seed: int) -> World:
     if town is None:
         return World.town(DEFAULT_PRESET, town_seed)
     if ":" in town or town.lower().endswith(".xodr"):
-        from coral.maps import load_world
+        from coral.sim.maps import load_world
 
         return load_world(town)
     return World.town(town, town_seed)
@@ -221,6 +79,39 @@ def _config_json(config: Mapping[str, Any] | str | None) -> str:
 def _lidar_bins(config_json: str) -> int:
     lidar = json.loads(config_json).get("lidar", {})
     return int(lidar.get("n_bins", 64)) if isinstance(lidar, dict) else 64
+
+
+
+@dataclass
+class Built:
+    """What both env classes are made of."""
+
+    world: World
+    sim: BatchEnv
+    layout: ObservationLayout
+    reward: RewardFn
+    view: Any
+
+
+def build(owner: object, n_envs: int, reward_fn: RewardArg, world: World | None, town: str | None, town_seed: int,
+          config: Mapping[str, Any] | str | None, seed: int, threads: int, episodes: Sequence[str] | None,
+          loop: bool, render_mode: str | None, render_size_px: int) -> Built:
+    """The batch env, observation layout, reward (owned by ``owner``) and
+    top-down view (with a render mode) of a :class:`CoralEnv` or
+    :class:`coral.envs.CoralVecEnv`."""
+    check_render_mode(render_mode)
+    cfg = _config_json(config)
+    w = _world(world, town, town_seed)
+    sim = BatchEnv(w, n_envs, cfg, seed=seed, threads=threads,
+                   episodes=list(episodes) if episodes is not None else None, loop=loop)
+    view = None
+    if render_mode is not None:
+        from coral.envs.topdown import LiveView
+
+        view = LiveView(w, cfg, n_envs, size_px=render_size_px)
+        for i in range(n_envs):
+            view.start(sim, i)
+    return Built(w, sim, ObservationLayout.for_bins(_lidar_bins(cfg)), claim_reward(reward_fn, owner), view)
 
 
 class CoralEnv(gym.Env[npt.NDArray[Any], npt.NDArray[Any]]):
@@ -268,26 +159,16 @@ class CoralEnv(gym.Env[npt.NDArray[Any], npt.NDArray[Any]]):
         render_mode: str | None = None,
         render_size_px: int = 480,
     ) -> None:
-        check_render_mode(render_mode)
-        cfg = _config_json(config)
-        self.world = _world(world, town, town_seed)
+        b = build(self, 1, reward_fn, world, town, town_seed, config, seed, 1, episodes, loop, render_mode,
+                  render_size_px)
+        self.world, self.sim, self.layout, self.reward_fn, self._view = b.world, b.sim, b.layout, b.reward, b.view
         self._n_listed = len(episodes) if episodes is not None else 0
-        self.sim = BatchEnv(self.world, 1, cfg, seed=seed, threads=1,
-                            episodes=list(episodes) if episodes is not None else None, loop=loop)
-        self.layout = ObservationLayout.for_bins(_lidar_bins(cfg))
         self.observation_space = self.layout.space()
         self.action_space = action_space()
-        self.reward_fn = claim_reward(reward_fn, self)
         self.render_mode = render_mode
         self._action = np.zeros((1, 3), dtype=np.float32)
         self._ended = False
         self.reward_fn.reset(1)
-        self._view: Any = None
-        if render_mode is not None:
-            from coral.render import LiveView
-
-            self._view = LiveView(self.world, cfg, 1, size_px=render_size_px)
-            self._view.start(self.sim, 0)
 
     def _check_active(self) -> None:
         if not self.sim.active()[0]:
@@ -366,6 +247,6 @@ def register_envs() -> None:
     for preset in town_presets():
         env_id = f"coral/{preset.capitalize()}-v0"
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="coral.env:CoralEnv", kwargs={"town": preset})
+            gym.register(id=env_id, entry_point="coral.envs.gym_env:CoralEnv", kwargs={"town": preset})
     if "coral/Town-v0" not in gym.registry:
-        gym.register(id="coral/Town-v0", entry_point="coral.env:CoralEnv")
+        gym.register(id="coral/Town-v0", entry_point="coral.envs.gym_env:CoralEnv")

@@ -11,12 +11,12 @@ Inputs
     RUN/stage_evals/stage{k}_{mid|end}.jsonl
                         during-training evaluations at stage k (mid-stage and
                         end of stage): one result dict per line, the keys of
-                        coral.evaluate.evaluate's results plus "stage" (int),
+                        coral.evaluation.protocol.evaluate's results plus "stage" (int),
                         "when" ("mid" | "end") and "global_step" (int)
-    RUN/progress.csv    learning curves (see coral.curves)
+    RUN/progress.csv    learning curves (see coral.evaluation.curves)
 
 *Evaluation directory* ``EVAL``: what ``coral eval`` writes (summary.json;
-see coral.eval_run), optionally with the run's ``run.json`` inside (``coral
+see coral.evaluation.runs), optionally with the run's ``run.json`` inside (``coral
 eval --model RUN`` copies it).
 
 *Association*: ``RUN:EVAL`` names the run an evaluation belongs to
@@ -48,15 +48,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from coral.systems import REGISTRY
 from coral._sim import ConfigError
-from coral.atomic import write_text
-from coral.eval_run import RUN_FILE, SUMMARY_FILE, metric_columns, read_jsonl
-from coral.metrics import COLUMNS, MeanCI, fisher_exact_p, mean_ci, summarize
-from coral.stage_evals import STAGE_EVALS
-from coral.tables import Column, Table, format_p
+from coral.common.atomic import write_text
+from coral.evaluation.runs import RUN_FILE, SUMMARY_FILE, metric_columns, read_jsonl
+from coral.evaluation.metrics import COLUMNS, MeanCI, fisher_exact_p, mean_ci, summarize
+from coral.evaluation.stage_evals import STAGE_EVALS
+from coral.evaluation.tables import Column, Table, format_p
 
 #: Display names of the systems (run.json "system").
-SYSTEMS = {"coral": "CORAL", "e2e_ppo": "E2E PPO", "curla_ppo": "CuRLA-Inspired PPO"}
+#: Row labels of the registered systems.
+SYSTEMS = {name: s.display_name for name, s in REGISTRY.items()}
 
 #: run.json fields and their types.
 RUN_FIELDS: dict[str, type] = {
@@ -268,7 +270,7 @@ _SEED_NOTE = ("With several seeds per configuration a cell gives the mean over s
 
 def per_stage_table(runs: Sequence[Run], config: str | Path | None = None) -> Table | None:
     """The paper's per-stage comparison from the runs' stage evaluations."""
-    from coral.evaluate import load_stages
+    from coral.evaluation.protocol import load_stages
 
     try:
         ranges = {k: (s["d_min_m"], s["d_max_m"]) for k, s in enumerate(load_stages(config))}
@@ -495,7 +497,7 @@ def _safe(name: str) -> str:
 
 def learning_curves(runs: Sequence[Run], out: Path) -> list[Path]:
     """curves/<run>.png per run with a progress.csv, and curves/all.png."""
-    from coral.curves import plot_curves, read_progress
+    from coral.evaluation.curves import plot_curves, read_progress
 
     have = [(r, read_progress(r.path / PROGRESS)) for r in runs if (r.path / PROGRESS).is_file()]
     written = []

@@ -1,8 +1,8 @@
 """Result tables written three ways: Markdown (for reading), CSV and JSON
-(for tools). All writes are atomic (:mod:`coral.atomic`).
+(for tools). All writes are atomic (:mod:`coral.common.atomic`).
 
 A cell is a str, int, float, None (undefined, shown as an em dash) or a
-:class:`coral.metrics.MeanCI` (a mean over seeds with its 95 % CI, shown
+:class:`coral.evaluation.metrics.MeanCI` (a mean over seeds with its 95 % CI, shown
 ``mean ± half``; CSV gives it a ``<key>_ci95`` and ``<key>_n`` column
 beside ``<key>``, JSON an object ``{"mean", "ci95", "n"}``).
 """
@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from coral.atomic import write_json, write_text
-from coral.metrics import MeanCI
+from coral.common.atomic import write_json, write_text
+from coral.evaluation.metrics import MeanCI
 
 #: Shown for undefined values.
 DASH = "—"

@@ -26,14 +26,14 @@ import numpy.typing as npt
 
 from coral._sim import BatchEnv, ConfigError, EpisodeError, World
 from coral.config import DEFAULT_CONFIG, read_tables
-from coral.atomic import atomic_open
-from coral.env import ACTION_HIGH, ACTION_LOW
-from coral.models import PolicyFn
+from coral.common.atomic import atomic_open
+from coral.sim.layout import ACTION_HIGH, ACTION_LOW
+from coral.systems.models import PolicyFn
 
 #: The repository's paper configuration (per-stage settings).
 PAPER_CONFIG = DEFAULT_CONFIG
 
-#: A policy: a :data:`coral.models.PolicyFn`, or "autopilot" / "random".
+#: A policy: a :data:`coral.systems.models.PolicyFn`, or "autopilot" / "random".
 Policy = Union[PolicyFn, str]
 
 #: Called with (episodes finished, episodes to play).
@@ -192,7 +192,7 @@ def evaluate(
     """Plays every episode of ``episodes`` exactly once and returns their
     results in list order.
 
-    :param policy: a :data:`coral.models.PolicyFn` (float32 observations
+    :param policy: a :data:`coral.systems.models.PolicyFn` (float32 observations
         ``(n, obs_dim)`` -> actions ``(n, 3)``, deterministic), ``"autopilot"``
         (the simulator's reference driver) or ``"random"`` (uniform in the
         action box, seeded by ``seed`` and each episode's index).
@@ -229,7 +229,7 @@ def evaluate(
     if isinstance(policy, str) and policy not in ("autopilot", "random"):
         raise ConfigError(f"policy {policy!r}: expected a policy function, 'autopilot' or 'random'")
     n = max(1, min(int(n_envs), len(eps)))
-    # A system-aware policy (coral.models.load_policy) brings its observer
+    # A system-aware policy (coral.systems.models.load_policy) brings its observer
     # and the env keys it needs (LiDAR bins, camera, extra terminations).
     observer = getattr(policy, "observer", None)
     cfg = eval_config(stage, {**getattr(policy, "env_config", {}), **dict(config or {})})

@@ -6,7 +6,7 @@ with its current deterministic policy. Each call plays ``n`` (10) episodes
 sampled at stage k's route lengths, under the evaluation-mode termination
 and stage k's off-route criterion, and writes
 ``RUN/stage_evals/stage{k}_{when}.jsonl``: one result per line
-(:func:`coral.evaluate.evaluate`'s keys) plus ``stage``, ``when`` and
+(:func:`coral.evaluation.protocol.evaluate`'s keys) plus ``stage``, ``when`` and
 ``global_step``. ``coral report RUN`` pools mid and end into one cell (20
 episodes).
 
@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from coral._sim import ConfigError, World
-from coral.atomic import write_jsonl
-from coral.evaluate import Policy, evaluate, sample_episode_list
+from coral.common.atomic import write_jsonl
+from coral.evaluation.protocol import Policy, evaluate, sample_episode_list
 
 STAGE_EVALS = "stage_evals"
 WHEN = ("mid", "end")

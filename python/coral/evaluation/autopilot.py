@@ -9,15 +9,15 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from coral._sim import BatchEnv, World
-from coral.evaluate import eval_config
-from coral.metrics import summarize
-from coral.progress import Progress
+from coral.evaluation.protocol import eval_config
+from coral.evaluation.metrics import summarize
+from coral.common.progress import Progress
 
 def __getattr__(name: str) -> Any:
     """``STAGE4_EVAL``: the paper's Stage-4 mission (100-150 m) under its
     evaluation-mode termination (goal, collision, 600-step stuck, 5000-step
     timeout), with the Stage-4 off-route criterion of ``configs/coral.toml``
-    (read when first used; see :func:`coral.evaluate.eval_config`)."""
+    (read when first used; see :func:`coral.evaluation.protocol.eval_config`)."""
     if name == "STAGE4_EVAL":
         return eval_config()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -33,7 +33,7 @@ class Tally:
         self.episodes.append(summary)
 
     def table(self) -> dict[str, Any]:
-        """The paper's metrics over the episodes (:func:`coral.metrics.summarize`)."""
+        """The paper's metrics over the episodes (:func:`coral.evaluation.metrics.summarize`)."""
         return summarize(self.episodes)
 
 

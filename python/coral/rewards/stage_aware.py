@@ -17,7 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from coral.config import Reward
-from coral.env import QUANTITY, REASONS
+from coral.sim.quantities import QUANTITY, REASONS
 
 F = npt.NDArray[np.float64]
 
@@ -33,7 +33,7 @@ def _col(q: npt.NDArray[np.float32], name: str) -> F:
 
 
 class StageAwareReward:
-    """The paper's reward as a :class:`coral.env.RewardFn`."""
+    """The paper's reward as a :class:`coral.rewards.base.RewardFn`."""
 
     #: The weighted components, by name (``last_terms`` adds EXTRA).
     terms = TERMS

@@ -1,0 +1,184 @@
+"""`coral train`: PPO with the stage-aware reward and the five-stage
+curriculum on coral's batch environment.
+
+A run directory holds::
+
+    run.json                 what was trained (system, seed, map, budget, switches)
+    config.toml              the configuration file used (as written: a tuned
+                             variant names its ``base``)
+    config.json              the configuration as read: base merged, --set applied
+    progress.csv             one row per PPO update (learning curves)
+    stage_evals/stage{k}_{mid|end}.jsonl   during-training stage evaluations
+    checkpoints/step_{N}/    model.zip, vecnormalize.pkl, state.json
+    final/                   the same at the end of the budget
+    tb/                      TensorBoard logs
+
+Every file is written atomically; `--resume` continues from the newest
+checkpoint with the same global step, stage and normalization statistics.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+from coral.common import atomic
+from coral._sim import ConfigError
+from coral.config import Config, as_dict
+from coral.training.curriculum import Curriculum
+from coral.sim.maps import load_world
+from coral.envs.vec_env import CoralVecEnv
+from coral.systems import VAE_FILE, System, get_system
+from coral.systems.models import MODEL_FILE, NORMALIZE_FILE
+from coral.training.callbacks import STATE_FILE, CoralCallback, truncate_progress
+
+
+@dataclass
+class RunSpec:
+    """What to train, from the CLI."""
+
+    config: Config
+    map: str
+    out: Path
+    seed: int = 0
+    total_steps: int | None = None
+    n_envs: int | None = None
+    resume: bool = False
+    system: str = "coral"
+    progress: bool = True
+    #: The frozen VAE of a camera baseline (``coral vae train``'s vae.pt).
+    vae: Path | None = None
+
+
+def env_config(cfg: Config, stage: dict[str, Any], system: System | str = "coral") -> dict[str, Any]:
+    """The training env's config: the run's step limit, the stage's
+    parameters and what the system needs (LiDAR bins, camera, episode ends)."""
+    if isinstance(system, str):
+        system = get_system(system)
+    return {
+        "mode": "train",
+        "max_steps": cfg.train.episode_step_limit,
+        "lidar": {"n_bins": system.lidar_bins(cfg)},
+        "stage": stage,
+        **system.env_config(cfg),
+    }
+
+
+def _latest_checkpoint(out: Path) -> Path | None:
+    best: tuple[int, Path] | None = None
+    for d in (out / "checkpoints").glob("step_*"):
+        if (d / STATE_FILE).is_file() and (d / MODEL_FILE).is_file():
+            step = json.loads((d / STATE_FILE).read_text())["global_step"]
+            if best is None or step > best[0]:
+                best = (step, d)
+    fin = out / "final"
+    if (fin / STATE_FILE).is_file():
+        step = json.loads((fin / STATE_FILE).read_text())["global_step"]
+        if best is None or step >= best[0]:
+            best = (step, fin)
+    return best[1] if best else None
+
+
+
+def train(run: RunSpec) -> Path:
+    """Trains (or resumes) one run; returns the final model directory."""
+    cfg = run.config
+    out = run.out
+    system = get_system(run.system)
+    total = run.total_steps if run.total_steps is not None else cfg.train.total_steps
+    if total < 1:
+        raise ConfigError(f"total steps {total}: must be >= 1")
+    n_envs = run.n_envs or cfg.train.n_envs
+    if cfg.ppo.n_steps % n_envs:
+        raise ConfigError(f"--envs {n_envs} must divide the {cfg.ppo.n_steps} steps per PPO update")
+    ckpt = _latest_checkpoint(out) if run.resume else None
+    if run.resume and ckpt is None:
+        raise FileNotFoundError(f"--resume: no checkpoint in {out}")
+    if not run.resume and (out / "run.json").exists():
+        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if ckpt is not None:
+        prev = json.loads((out / "run.json").read_text()).get("system", "coral")
+        if prev != system.name:
+            raise ConfigError(f"{out}: a run of system {prev!r}; resuming it as --system {system.name} is not possible")
+        if system.needs_vae and run.vae is None and (ckpt / VAE_FILE).is_file():
+            run.vae = ckpt / VAE_FILE
+    if system.needs_vae and run.vae is None:
+        raise ConfigError(f"--system {system.name} needs --vae (a vae.pt from `coral vae train --latent "
+                          f"{system.latent_dim}`)")
+    if not system.needs_vae and run.vae is not None:
+        raise ConfigError(f"--vae is for the camera baselines (e2e_ppo, curla_ppo), not for {system.name}")
+    cur = Curriculum.from_config(cfg, total, red_light_end=system.red_light_end(cfg))
+
+    world = load_world(run.map)
+    start_step = 0
+    if ckpt is not None:
+        state = json.loads((ckpt / STATE_FILE).read_text())
+        start_step = int(state["global_step"])
+        if start_step >= total:
+            print(f"[coral] {out} is complete ({start_step:,} of {total:,} steps)", file=sys.stderr)
+            return out / "final"
+    reward = system.reward(cfg, 0)
+    system.set_reward_stage(reward, cur, start_step)
+    # A resumed run draws fresh episodes: its streams start from seed + step.
+    vec = CoralVecEnv(n_envs, reward_fn=reward, world=world,
+                      config=env_config(cfg, cur.sim_params(start_step), system),
+                      seed=run.seed + start_step, threads=cfg.train.sim_threads)
+    vae = None
+    if system.needs_vae:
+        from coral.vae import load_vae
+
+        assert run.vae is not None
+        vae = load_vae(run.vae)
+        system.check_vae(vae, run.vae)
+    observer = system.observer(cfg, vec.layout, vae)
+    monitored = VecMonitor(system.observe(vec, observer))
+    norm: VecNormalize | None
+    if ckpt is not None and (ckpt / NORMALIZE_FILE).is_file():
+        norm = VecNormalize.load(str(ckpt / NORMALIZE_FILE), monitored)
+        norm.training = True
+        env: Any = norm
+    elif cfg.ppo.normalize_obs or cfg.ppo.normalize_reward:
+        norm = VecNormalize(monitored, norm_obs=cfg.ppo.normalize_obs, norm_reward=cfg.ppo.normalize_reward,
+                            gamma=cfg.ppo.gamma)
+        env = norm
+    else:
+        norm, env = None, monitored
+
+    tb = str(out / "tb")
+    if ckpt is not None:
+        model = PPO.load(ckpt / MODEL_FILE, env=env, device="cpu", tensorboard_log=tb)
+        truncate_progress(out / "progress.csv", start_step)
+        print(f"[coral] resuming {out} at step {start_step:,} (stage {cur.stage_at(start_step)})", file=sys.stderr)
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        p = cfg.ppo
+        model = PPO(
+            "MlpPolicy", env, learning_rate=p.learning_rate, n_steps=p.n_steps // n_envs, batch_size=p.batch_size,
+            n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
+            ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm,
+            policy_kwargs={**system.policy_kwargs(cfg, vec.layout), "log_std_init": p.log_std_init},
+            tensorboard_log=tb, seed=run.seed, device="cpu",
+            verbose=0,
+        )
+        meta = {
+            "system": run.system, "seed": run.seed, "map": world.name, "map_spec": run.map, "total_steps": total,
+            "n_envs": n_envs, "reward_schedule": cfg.curriculum.reward_schedule,
+            "distance_schedule": cfg.curriculum.distance_schedule, "lidar_bins": system.lidar_bins(cfg),
+            "config": cfg.source, "stage_starts": list(cur.starts),
+            "vae": str(run.vae) if run.vae is not None else None,
+        }
+        atomic.write_text(out / "run.json", json.dumps(meta, indent=2) + "\n")
+        if Path(cfg.source).is_file():
+            shutil.copyfile(cfg.source, out / "config.toml")
+        atomic.write_text(out / "config.json", json.dumps(as_dict(cfg), indent=2) + "\n")
+    cb = CoralCallback(run, system, cur, reward, vec, norm, world, observer)
+    model.learn(total_timesteps=total - model.num_timesteps, callback=cb, reset_num_timesteps=False,
+                tb_log_name="ppo")
+    return out / "final"
