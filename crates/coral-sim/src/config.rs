@@ -353,6 +353,25 @@ mod tests {
     }
 
     #[test]
+    fn vehicle_model_defaults_to_dynamic_and_kinematic_is_the_original_car() {
+        use crate::vehicle::{VehicleModel, VehicleParams};
+        assert_eq!(EnvConfig::default().vehicle.model, VehicleModel::Dynamic);
+        let c = EnvConfig::from_json(r#"{"vehicle": {"model": "kinematic"}}"#).unwrap();
+        assert_eq!(c.vehicle, VehicleParams::kinematic());
+        let c = EnvConfig::from_json(r#"{"vehicle": {"mu": 0.5}}"#).unwrap();
+        assert_eq!(c.vehicle, VehicleParams { mu: 0.5, ..VehicleParams::dynamic() });
+        let e = EnvConfig::from_json(r#"{"vehicle": {"muu": 0.5}}"#).unwrap_err().to_string();
+        assert!(e.contains("muu"), "{e}");
+        let e = EnvConfig::from_json(r#"{"vehicle": {"mu": -0.5}}"#).unwrap_err().to_string();
+        assert!(e.contains("mu") && e.contains("-0.5"), "{e}");
+        let e = EnvConfig::from_json(r#"{"vehicle": {"blend_speed_low_mps": 6.0}}"#).unwrap_err().to_string();
+        assert!(e.contains("blend_speed_high_mps"), "{e}");
+        // A serialized config (what Python's default_config() returns) reads back unchanged.
+        let c = EnvConfig::default();
+        assert_eq!(EnvConfig::from_json(&serde_json::to_string(&c).unwrap()).unwrap(), c);
+    }
+
+    #[test]
     fn reason_codes_and_names_are_unique() {
         let mut codes: Vec<u8> = TerminationReason::ALL.iter().map(|r| *r as u8).collect();
         let mut names: Vec<&str> = TerminationReason::ALL.iter().map(|r| r.name()).collect();

@@ -1352,6 +1352,96 @@ mod tests {
         assert!((v.rear_axle() - Vec2::new(10.0, 3.55)).norm() < 1e-12);
     }
 
+    /// The kinematic step as it was before the dynamic model, verbatim:
+    /// the reference for bit-for-bit reproducibility of `model = "kinematic"`.
+    fn original_kinematic_step(p: &VehicleParams, s: &mut VehicleState, a: Action) {
+        let n = p.substeps;
+        let h = p.dt_s / n as f64;
+        let steer_target = a.steer as f64 * p.max_steer_rad;
+        let max_dsteer = p.steer_rate_rad_s * h;
+        let inv_mass = 1.0 / p.mass_kg;
+        let rolling_n = p.rolling_resistance * p.mass_kg * GRAVITY_MPS2;
+        let throttle = a.throttle as f64;
+        let brake_decel = a.brake as f64 * p.max_brake_decel_mps2;
+        let inv_wheelbase = 1.0 / p.wheelbase_m;
+        let to_center = p.rear_axle_to_center_m();
+        let yaw0 = s.yaw_rad;
+        let v0 = s.speed_mps;
+        let mut yaw = yaw0;
+        let mut v = v0;
+        let mut delta = s.steer_rad;
+        let mut d_rear = Vec2::zeros();
+        for _ in 0..n {
+            let delta_prev = delta;
+            delta += (steer_target - delta).clamp(-max_dsteer, max_dsteer);
+            let drive = throttle * p.max_drive_force_n.min(p.max_power_w / v.max(POWER_REF_SPEED_MPS));
+            let acc = (drive - rolling_n - p.drag_area * v * v) * inv_mass - brake_decel;
+            let v_free = v + acc * h;
+            let (v_next, ds) = if v_free < 0.0 {
+                (0.0, v * v / (-2.0 * acc))
+            } else if v_free > p.max_speed_mps {
+                let t_cap = (p.max_speed_mps - v) / acc;
+                (p.max_speed_mps, 0.5 * (v + p.max_speed_mps) * t_cap + p.max_speed_mps * (h - t_cap))
+            } else {
+                (v_free, 0.5 * (v + v_free) * h)
+            };
+            v = v_next;
+            let curvature = (0.5 * (delta_prev + delta)).tan() * inv_wheelbase;
+            let dyaw = curvature * ds;
+            d_rear += heading_vec(yaw + 0.5 * dyaw) * (ds * sinc(0.5 * dyaw));
+            yaw += dyaw;
+        }
+        s.position += d_rear + (heading_vec(yaw) - heading_vec(yaw0)) * to_center;
+        s.yaw_rad = wrap_angle(yaw);
+        s.speed_mps = v;
+        s.steer_rad = delta;
+        s.accel_mps2 = (v - v0) / p.dt_s;
+        s.yaw_rate_rad_s = (yaw - yaw0) / p.dt_s;
+        s.applied = a;
+    }
+
+    #[test]
+    fn kinematic_model_reproduces_the_original_car_bit_for_bit() {
+        let p: VehicleParams = serde_json::from_str(r#"{"model": "kinematic"}"#).unwrap();
+        let mut v = Vehicle::new(p).unwrap();
+        v.reset(Vec2::new(3.5, -7.25), 2.0, 4.0).unwrap();
+        let mut reference = *v.state();
+        // A deterministic pseudo-random drive: steering sweeps, throttle,
+        // brake to standstill, the speed cap.
+        let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+        let mut rnd = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f32 / (1u64 << 53) as f32
+        };
+        for k in 0..3000 {
+            let a = match (k / 200) % 4 {
+                0 => act(2.0 * rnd() - 1.0, rnd(), 0.0),
+                1 => act(2.0 * rnd() - 1.0, 1.0, 0.0),
+                2 => act(rnd() - 0.5, 0.0, rnd()),
+                _ => act(-1.0, 0.0, 1.0),
+            };
+            v.step(a).unwrap();
+            original_kinematic_step(&p, &mut reference, a.clamped().unwrap());
+            let s = v.state();
+            assert_eq!(
+                (s.position, s.yaw_rad, s.speed_mps, s.steer_rad, s.accel_mps2, s.yaw_rate_rad_s, s.applied),
+                (
+                    reference.position,
+                    reference.yaw_rad,
+                    reference.speed_mps,
+                    reference.steer_rad,
+                    reference.accel_mps2,
+                    reference.yaw_rate_rad_s,
+                    reference.applied
+                ),
+                "step {k}"
+            );
+        }
+        assert!(v.state().speed_mps >= 0.0);
+    }
+
     // ---- The dynamic model -------------------------------------------------
 
     const G: f64 = GRAVITY_MPS2;
