@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -173,7 +174,7 @@ def test_separate_rewards_are_independent(world: World) -> None:
 
 
 def test_gym_make_works_bare_with_the_default_reward() -> None:
-    env = gym.make("coral/Grid-v0")
+    env = gym.make("coral/Grid-v1")
     obs, _ = env.reset(seed=0)
     assert obs.shape == (99,)
     inner = env.unwrapped
@@ -210,7 +211,7 @@ def test_human_render_needs_a_display(world: World, monkeypatch: pytest.MonkeyPa
 
 def test_record_video(world: World, tmp_path: Path) -> None:
     pytest.importorskip("moviepy")
-    env = gym.make("coral/Grid-v0", render_mode="rgb_array", config={"max_steps": 15}, render_size_px=128)
+    env = gym.make("coral/Grid-v1", render_mode="rgb_array", config={"max_steps": 15}, render_size_px=128)
     env = gym.wrappers.RecordVideo(env, str(tmp_path / "videos"), episode_trigger=lambda k: k == 0, disable_logger=True)
     env.reset(seed=0)
     for _ in range(15):
@@ -224,7 +225,7 @@ def test_make_vec_env_and_vec_video(world: World, tmp_path: Path) -> None:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecVideoRecorder
 
-    venv = make_vec_env("coral/Grid-v0", n_envs=2, seed=0, env_kwargs={"config": {"max_steps": 20},
+    venv = make_vec_env("coral/Grid-v1", n_envs=2, seed=0, env_kwargs={"config": {"max_steps": 20},
                                                                         "render_size_px": 96})
     obs = venv.reset()
     assert obs.shape == (2, 99)
@@ -241,3 +242,36 @@ def test_make_vec_env_and_vec_video(world: World, tmp_path: Path) -> None:
         rec.step(np.tile([0.0, 0.5, 0.0], (2, 1)).astype(np.float32))
     rec.close()
     assert list(tmp_path.glob("*.mp4"))
+
+
+def lateral_accel_g(poses: np.ndarray, dt: float = 0.05) -> np.ndarray:
+    """|v x a| / |v| of a path of (x, y, yaw) poses, in g."""
+    v = np.diff(poses[:, :2], axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    vm = (v[1:] + v[:-1]) / 2
+    return np.abs(vm[:, 0] * a[:, 1] - vm[:, 1] * a[:, 0]) / np.linalg.norm(vm, axis=1) / 9.81
+
+
+def test_env_ids_name_the_vehicle_model() -> None:
+    """-v1: the default dynamic car, bounded by tyre friction; -v0: the
+    earlier kinematic car, whatever config the caller passes. Full throttle
+    for 3 s, then full lock: the kinematic car corners at over 3 g."""
+    peak = {}
+    for version in ("v0", "v1"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # gymnasium: "-v0 is out of date"
+            env = gym.make(f"coral/Grid-{version}", config={"max_steps": 200})
+        env.reset(seed=0)
+        inner = env.unwrapped
+        assert isinstance(inner, CoralEnv)
+        for _ in range(60):
+            env.step(np.array([0.0, 1.0, 0.0], dtype=np.float32))
+        poses = [inner.sim.poses()[0].copy()]
+        for _ in range(25):
+            *_, term, trunc, _ = env.step(np.array([1.0, 1.0, 0.0], dtype=np.float32))
+            if term or trunc:
+                break
+            poses.append(inner.sim.poses()[0].copy())
+        peak[version] = float(lateral_accel_g(np.array(poses)).max())
+    assert peak["v0"] > 3.0, peak
+    assert 0.8 < peak["v1"] < 1.05, peak

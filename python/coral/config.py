@@ -213,6 +213,16 @@ class Baselines:
     curla: CuRLABaseline
 
 
+#: The simulator's vehicle models (``vehicle.model``).
+VEHICLE_MODELS = ("dynamic", "kinematic")
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    #: "dynamic" (tyre friction, the default) or "kinematic" (the earlier car).
+    model: str
+
+
 @dataclass(frozen=True)
 class Config:
     curriculum: Curriculum
@@ -221,6 +231,7 @@ class Config:
     reward: Reward
     train: Train
     baselines: Baselines
+    vehicle: Vehicle
     #: The simulator's StageParams of stages 0-4, as TOML tables.
     stage: list[dict[str, Any]] = field(default_factory=list)
     source: str = ""
@@ -322,6 +333,8 @@ def _validate(c: Config, src: str) -> None:
         raise bad("ppo.log_std_init", c.ppo.log_std_init, "must be finite")
     if c.policy.activation not in ACTIVATIONS:
         raise bad("policy.activation", c.policy.activation, f"one of {sorted(ACTIVATIONS)}")
+    if c.vehicle.model not in VEHICLE_MODELS:
+        raise bad("vehicle.model", c.vehicle.model, f"one of {', '.join(VEHICLE_MODELS)}")
     _validate_baselines(c.baselines, bad)
 
 

@@ -1,5 +1,5 @@
 """Environments over the Rust batch env: :class:`CoralEnv` (a
-``gymnasium.Env``, registered as ``coral/Grid-v0`` ...) and
+``gymnasium.Env``, registered as ``coral/Grid-v1`` ...) and
 :class:`CoralVecEnv` (a stable-baselines3 ``VecEnv`` of N envs stepped in
 Rust, what PPO trains on); :mod:`coral.envs.topdown` draws them."""
 

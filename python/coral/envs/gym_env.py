@@ -3,8 +3,10 @@
 * :class:`coral.envs.CoralVecEnv` — a stable-baselines3 ``VecEnv`` of N
   environments stepped in parallel in Rust (what PPO trains on).
 * :class:`CoralEnv` — a single ``gymnasium.Env``, registered as
-  ``coral/Grid-v0``, ``coral/Compact-v0``, ``coral/Suburb-v0`` (one per
-  built-in town preset) and ``coral/Town-v0`` (pass ``town=`` or ``world=``).
+  ``coral/Grid-v1``, ``coral/Compact-v1``, ``coral/Suburb-v1`` (one per
+  built-in town preset) and ``coral/Town-v1`` (pass ``town=`` or ``world=``),
+  on the default (dynamic) car; the ``-v0`` ids keep the earlier kinematic
+  car.
 
 The simulator returns raw per-step quantities (``quantity_names()``); a
 reward function turns them into rewards, vectorised over envs (see
@@ -240,13 +242,25 @@ class CoralEnv(gym.Env[npt.NDArray[Any], npt.NDArray[Any]]):
         super().close()
 
 
+def kinematic_env(**kwargs: Any) -> CoralEnv:
+    """A :class:`CoralEnv` on the earlier kinematic car (the ``-v0`` ids):
+    ``vehicle.model = "kinematic"`` merged into the given config."""
+    cfg = json.loads(_config_json(kwargs.pop("config", None)))
+    cfg["vehicle"] = {"model": "kinematic", **dict(cfg.get("vehicle") or {})}
+    return CoralEnv(config=cfg, **kwargs)
+
+
 def register_envs() -> None:
-    """Registers the gymnasium ids (idempotent)."""
+    """Registers the gymnasium ids (idempotent): ``coral/<Town>-v1`` on the
+    default car (dynamic, tyre friction) for every built-in town and
+    ``coral/Town-v1`` (pass ``town=`` or ``world=``); the ``-v0`` ids keep
+    the earlier kinematic car, so results made with them reproduce."""
     from coral._sim import town_presets
 
-    for preset in town_presets():
-        env_id = f"coral/{preset.capitalize()}-v0"
-        if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="coral.envs.gym_env:CoralEnv", kwargs={"town": preset})
-    if "coral/Town-v0" not in gym.registry:
-        gym.register(id="coral/Town-v0", entry_point="coral.envs.gym_env:CoralEnv")
+    for version, entry in (("v1", "coral.envs.gym_env:CoralEnv"), ("v0", "coral.envs.gym_env:kinematic_env")):
+        for preset in town_presets():
+            env_id = f"coral/{preset.capitalize()}-{version}"
+            if env_id not in gym.registry:
+                gym.register(id=env_id, entry_point=entry, kwargs={"town": preset})
+        if f"coral/Town-{version}" not in gym.registry:
+            gym.register(id=f"coral/Town-{version}", entry_point=entry)

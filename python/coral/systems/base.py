@@ -125,6 +125,12 @@ class System:
         """Env config keys the system adds to the shared ones."""
         return {}
 
+    def model_env(self, cfg: Config) -> dict[str, Any]:
+        """Every env key a model of this system is trained and played with:
+        the shared vehicle model and :meth:`env_config`."""
+        own = self.env_config(cfg)
+        return {**own, "vehicle": {"model": cfg.vehicle.model, **own.get("vehicle", {})}}
+
     def red_light_end(self, cfg: Config) -> bool:
         """Whether its training episodes end on a red light run (a system
         that does not see the lights cannot be asked to stop for them)."""
@@ -170,7 +176,7 @@ class System:
     def write_model_files(self, dest: Path, cfg: Config, vae_path: Path | None) -> None:
         """``system.json`` (and the VAE) into a model directory being written."""
         doc: dict[str, Any] = {"system": self.name, "lidar_bins": self.lidar_bins(cfg),
-                               "env_config": self.env_config(cfg), **self.model_doc(cfg)}
+                               "env_config": self.model_env(cfg), **self.model_doc(cfg)}
         if vae_path is not None:
             shutil.copyfile(vae_path, dest / VAE_FILE)
             doc["vae"] = VAE_FILE
@@ -178,11 +184,24 @@ class System:
 
     def played(self, model_dir: Path, doc: dict[str, Any]) -> ModelSystem:
         """How to play a model saved with ``system.json`` = ``doc``."""
-        return ModelSystem(self.name, int(doc.get("lidar_bins", 64)), dict(doc.get("env_config") or {}), None)
+        return ModelSystem(self.name, int(doc.get("lidar_bins", 64)), played_env(doc), None)
 
     def playing(self, cfg: Config, observer: Observer) -> ModelSystem:
         """How to play the policy being trained (stage evaluations)."""
-        return ModelSystem(self.name, self.lidar_bins(cfg), self.env_config(cfg), observer)
+        return ModelSystem(self.name, self.lidar_bins(cfg), self.model_env(cfg), observer)
+
+
+#: The vehicle of models saved before ``system.json`` named one: they were
+#: all trained on the kinematic car.
+LEGACY_VEHICLE_MODEL = "kinematic"
+
+
+def played_env(doc: dict[str, Any] | None) -> dict[str, Any]:
+    """The env keys a saved model is played with (its ``system.json``'s,
+    the vehicle model defaulting to :data:`LEGACY_VEHICLE_MODEL`)."""
+    env = dict((doc or {}).get("env_config") or {})
+    env["vehicle"] = {"model": LEGACY_VEHICLE_MODEL, **dict(env.get("vehicle") or {})}
+    return env
 
 
 def read_system_doc(model_dir: Path) -> dict[str, Any] | None:

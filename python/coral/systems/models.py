@@ -8,7 +8,7 @@ from typing import Any, Callable
 import numpy as np
 import numpy.typing as npt
 
-from coral.systems.base import ModelSystem, read_system_doc
+from coral.systems.base import ModelSystem, played_env, read_system_doc
 
 #: Maps a batch of observations (n, obs_dim) to deterministic actions (n, 3).
 PolicyFn = Callable[[npt.NDArray[np.float32]], npt.NDArray[np.float32]]
@@ -79,5 +79,5 @@ def load_model_system(model_dir: Path) -> ModelSystem:
 
     doc = read_system_doc(model_dir)
     if doc is None:
-        return ModelSystem("coral", None, {}, None)
+        return ModelSystem("coral", None, played_env(None), None)
     return get_system(str(doc.get("system"))).played(model_dir, doc)

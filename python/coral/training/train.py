@@ -67,7 +67,7 @@ def env_config(cfg: Config, stage: dict[str, Any], system: System | str = "coral
         "max_steps": cfg.train.episode_step_limit,
         "lidar": {"n_bins": system.lidar_bins(cfg)},
         "stage": stage,
-        **system.env_config(cfg),
+        **system.model_env(cfg),
     }
 
 
@@ -171,6 +171,7 @@ def train(run: RunSpec) -> Path:
             "system": run.system, "seed": run.seed, "map": world.name, "map_spec": run.map, "total_steps": total,
             "n_envs": n_envs, "reward_schedule": cfg.curriculum.reward_schedule,
             "distance_schedule": cfg.curriculum.distance_schedule, "lidar_bins": system.lidar_bins(cfg),
+            "vehicle_model": cfg.vehicle.model,
             "config": cfg.source, "stage_starts": list(cur.starts),
             "vae": str(run.vae) if run.vae is not None else None,
         }
