@@ -175,13 +175,13 @@ def test_gymnasium_checkers_pass(world: World) -> None:
 
 def test_registered_ids() -> None:
     for preset in coral.town_presets():
-        env = gym.make(f"coral/{preset.capitalize()}-v0", reward_fn=ProgressReward())
+        env = gym.make(f"coral/{preset.capitalize()}-v1", reward_fn=ProgressReward())
         obs, info = env.reset(seed=1)
         assert obs.shape == (99,) and json.loads(info["episode"])["map"] == f"{preset}-0"
         obs, r, term, trunc, info = env.step(env.action_space.sample())
         assert set(info) >= {"speed", "lane_invasions", "red_violation", "route_remaining"}
         env.close()
-    env = gym.make("coral/Town-v0", town="compact", town_seed=2, reward_fn=ProgressReward())
+    env = gym.make("coral/Town-v1", town="compact", town_seed=2, reward_fn=ProgressReward())
     assert json.loads(env.reset()[1]["episode"])["map"] == "compact-2"
 
 

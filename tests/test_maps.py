@@ -55,6 +55,6 @@ def test_gymnasium_make_accepts_a_map_path() -> None:
     import gymnasium as gym
     from conftest import ProgressReward
 
-    env = gym.make("coral/Town-v0", town=str(CARLA / "Town02.xodr"), reward_fn=ProgressReward())
+    env = gym.make("coral/Town-v1", town=str(CARLA / "Town02.xodr"), reward_fn=ProgressReward())
     obs, info = env.reset(seed=0)
     assert json.loads(info["episode"])["map"] == "Town02" and obs.shape == (99,)

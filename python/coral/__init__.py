@@ -37,6 +37,7 @@ from coral._sim import (
     __version__,
     camera_classes,
     default_config,
+    derive_seed,
     observation_layout,
     quantity_names,
     termination_reasons,
@@ -63,6 +64,7 @@ __all__ = [
     "__version__",
     "camera_classes",
     "default_config",
+    "derive_seed",
     "observation_layout",
     "quantity_names",
     "termination_reasons",
@@ -73,7 +75,7 @@ __all__ = [
 #: ``BatchEnv.camera()`` frames.
 CAMERA_CLASSES: tuple[str, ...] = tuple(camera_classes())
 
-from coral.envs import CoralEnv, CoralVecEnv, register_envs
+from coral.envs import CoralEnv, register_envs
 from coral.rewards.base import RewardFn
 from coral.sim.layout import ObservationLayout
 
@@ -88,3 +90,12 @@ _compat.install()
 # Thread pools do not survive fork(): a child process must not wait on
 # workers that only exist in its parent.
 _os.register_at_fork(after_in_child=_sim._after_fork_in_child)
+
+
+def __getattr__(name: str) -> object:
+    # CoralVecEnv brings stable-baselines3 and torch: imported on first use.
+    if name == "CoralVecEnv":
+        from coral.envs.vec_env import CoralVecEnv
+
+        return CoralVecEnv
+    raise AttributeError(f"module 'coral' has no attribute {name!r}")

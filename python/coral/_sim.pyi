@@ -22,6 +22,7 @@ __all__ = [
     "camera_classes",
     "observation_layout",
     "default_config",
+    "derive_seed",
     "_after_fork_in_child",
     "DEFAULT_PRESET",
     "N_QUANTITIES",
@@ -151,3 +152,7 @@ def camera_classes() -> list[str]: ...
 def observation_layout(n_lidar: int = 64) -> list[dict[str, Any]]: ...
 def default_config() -> str: ...
 def _after_fork_in_child() -> None: ...
+def derive_seed(seed: int, domain: str, index: int) -> int:
+    """The seed of stream `index` of `domain` (e.g. "train", "stage_eval")
+    under run seed `seed`; streams of different seeds, domains or indices
+    are unrelated."""

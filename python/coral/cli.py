@@ -110,6 +110,11 @@ def _policy(args: argparse.Namespace) -> tuple[Any, str, Path | None, Path | Non
         return "autopilot", "autopilot", None, None, None
     if args.random:
         return "random", "random", None, None, None
+    if getattr(args, "onnx", None):
+        from coral.export.runtime import load_onnx_policy
+
+        onnx = load_onnx_policy(args.onnx)
+        return onnx, f"onnx {Path(args.onnx).resolve()}", None, None, onnx.lidar_bins
     import torch
 
     from coral.systems.models import load_policy, resolve_model_dir
@@ -123,12 +128,22 @@ def _policy(args: argparse.Namespace) -> tuple[Any, str, Path | None, Path | Non
     return load_policy(d), f"model {d}", d, run_json, bins
 
 
-def _add_policy_flags(p: argparse.ArgumentParser) -> None:
+#: Said wherever a model directory is loaded: PPO.load and vecnormalize.pkl unpickle.
+UNPICKLE_WARNING = ("loading it unpickles model.zip and vecnormalize.pkl, which runs any code they hold: load "
+                    "only models you trust (`coral export` + --onnx plays one without pickle)")
+
+
+def _add_policy_flags(p: argparse.ArgumentParser, onnx: bool = False) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--autopilot", action="store_true", help="the simulator's reference autopilot")
     g.add_argument("--random", action="store_true", help="uniform random actions (seeded by --seed)")
     g.add_argument("--model", metavar="RUN_OR_CHECKPOINT_DIR",
-                   help="a trained model: a run directory (its final/) or a directory holding model.zip")
+                   help="a trained model: a run directory (its final/) or a directory holding model.zip; "
+                        + UNPICKLE_WARNING.replace("%", "%%"))
+    if onnx:
+        g.add_argument("--onnx", metavar="POLICY.onnx",
+                       help="a policy exported by `coral export`, played with onnxruntime (no pickle, no torch; "
+                            "needs the 'onnx' extra)")
     p.add_argument("--lidar-bins", type=int, default=None,
                    help="LiDAR bins of the environment (default: the model's run.json or observation size; 64)")
 
@@ -363,6 +378,41 @@ def _add_vae_parser(sub: Any) -> None:
     t.set_defaults(func=_vae_train)
 
 
+# -- coral export ---------------------------------------------------------------------
+
+
+def _export(args: argparse.Namespace) -> int:
+    from coral.export.onnx import export_onnx
+    from coral.systems.models import resolve_model_dir
+
+    d = resolve_model_dir(args.model).resolve()
+    bins = args.lidar_bins
+    if bins is None and not (d / "system.json").is_file():
+        bins = model_lidar_bins(d, find_run_json(d))
+    meta = export_onnx(d, Path(args.onnx), lidar_bins=bins)
+    ins = ", ".join(f"{i['name']} {i['dtype']} {i['shape']}" for i in meta["coral.inputs"])
+    print(f"wrote {args.onnx}: {meta['coral.system']} policy, inputs {ins} -> actions (steer, throttle, brake)")
+    return 0
+
+
+def _add_export_parser(sub: Any) -> None:
+    x = sub.add_parser(
+        "export", help="export a trained model's deterministic policy to ONNX",
+        description="Writes one ONNX graph of the model's deterministic actor: the observation normalization of "
+                    "vecnormalize.pkl baked in, actions clipped to the action box, and for a camera baseline the "
+                    "VAE encoder inside (inputs: camera class ids and the non-image observation). Its metadata "
+                    "holds what playing it needs (`coral eval --onnx`, or onnxruntime alone). Security (--model): "
+                    + UNPICKLE_WARNING.replace("%", "%%") + "; the ONNX file written holds no code.")
+    x.add_argument("--model", required=True, metavar="RUN_OR_CHECKPOINT_DIR",
+                   help="a trained model: a run directory (its final/) or a directory holding model.zip; "
+                        + UNPICKLE_WARNING.replace("%", "%%"))
+    x.add_argument("--onnx", required=True, metavar="POLICY.onnx", help="output file")
+    x.add_argument("--lidar-bins", type=int, default=None,
+                   help="LiDAR bins, for a CORAL model saved without system.json (default: run.json or the "
+                        "observation size)")
+    x.set_defaults(func=_export)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="coral", description="CORAL on the coral driving simulator")
     sub = p.add_subparsers(dest="command", required=True)
@@ -409,7 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Plays each episode of a list once with a deterministic policy under the evaluation-mode "
                     "termination (goal, collision, 600-step stuck, 5000-step timeout) and writes per-episode "
                     "results and the paper's metrics. Reruns resume: finished episodes are not replayed.")
-    _add_policy_flags(e)
+    _add_policy_flags(e, onnx=True)
     e.add_argument("--maps", default=None,
                    help=f"comma-separated maps: built-in towns ({', '.join(town_presets())}, NAME:SEED) or .xodr "
                         f"paths (default: {DEFAULT_PRESET}, or the map of --episodes)")
@@ -470,6 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=_render)
 
     _add_vae_parser(sub)
+    _add_export_parser(sub)
     return p
 
 

@@ -507,6 +507,14 @@ fn quantity_names() -> Vec<&'static str> {
     NAMES.to_vec()
 }
 
+/// The seed of stream `index` of `domain` (e.g. "train", "stage_eval")
+/// under run seed `seed`: streams of different seeds, domains or indices are
+/// unrelated.
+#[pyfunction]
+fn derive_seed(seed: u64, domain: &str, index: u64) -> u64 {
+    coral_sim::batch::derive_seed(seed, domain, index)
+}
+
 /// Names of the semantic camera's classes, indexed by class id.
 #[pyfunction]
 fn camera_classes() -> Vec<&'static str> {
@@ -562,6 +570,7 @@ fn _sim(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(observation_layout, m)?)?;
     m.add_function(wrap_pyfunction!(default_config, m)?)?;
     m.add_function(wrap_pyfunction!(_after_fork_in_child, m)?)?;
+    m.add_function(wrap_pyfunction!(derive_seed, m)?)?;
     m.add("DEFAULT_PRESET", coral_sim::town::DEFAULT_PRESET)?;
     m.add("N_QUANTITIES", N_QUANTITIES)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

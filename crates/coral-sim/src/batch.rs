@@ -30,7 +30,7 @@ use crate::world::World;
 #[derive(Debug, Clone)]
 pub enum EpisodeSource {
     /// Sampled at the current stage's distances; env i's k-th episode uses
-    /// seed `mix(base_seed + i, k)`.
+    /// seed `mix(derive_seed(base_seed, TRAIN_STREAMS, i), k)`.
     Sampled { base_seed: u64 },
     /// A fixed list (evaluation), played once: env i plays a contiguous
     /// block of [`list_share`] entries, in list order, and goes idle when its
@@ -96,6 +96,22 @@ fn in_pool<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Se
         Some(p) => p.install(f),
         None => f(),
     }
+}
+
+/// Domain of the training envs' episode streams (see [`derive_seed`]).
+pub const TRAIN_STREAMS: &str = "train";
+
+/// FNV-1a hash of a domain name: the key that separates derived streams.
+fn domain_key(domain: &str) -> u64 {
+    domain.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01B3))
+}
+
+/// The seed of stream `index` of `domain` under run seed `seed`: two
+/// SplitMix rounds over (seed, domain, index), so that streams of different
+/// run seeds, domains or indices are unrelated (env i of seed s is not env
+/// i - 1 of seed s + 1, and no training stream is an evaluation list's).
+pub fn derive_seed(seed: u64, domain: &str, index: u64) -> u64 {
+    mix(mix(seed, domain_key(domain)), index)
 }
 
 /// SplitMix64 finaliser: decorrelates consecutive seeds.
@@ -540,7 +556,9 @@ fn start_next(slot: &mut Slot, i: usize, n: usize, source: &EpisodeSource, obs: 
         }
     };
     let episode = match (source, position) {
-        (EpisodeSource::Sampled { base_seed }, _) => Some(slot.env.sample_episode(mix(base_seed.wrapping_add(i as u64), k as u64))?),
+        (EpisodeSource::Sampled { base_seed }, _) => {
+            Some(slot.env.sample_episode(mix(derive_seed(*base_seed, TRAIN_STREAMS, i as u64), k as u64))?)
+        }
         (_, Some(p)) => source.list().map(|l| l[p].clone()),
         (_, None) => None,
     };
@@ -687,6 +705,30 @@ mod tests {
         let env0: Vec<u64> = seen.iter().filter(|x| x.0 == 0).map(|x| x.1).collect();
         let env1: Vec<u64> = seen.iter().filter(|x| x.0 == 1).map(|x| x.1).collect();
         assert_eq!((env0, env1), (vec![0, 1], vec![2, 3, 4]));
+    }
+
+    #[test]
+    fn training_streams_of_different_seeds_and_evaluation_lists_are_unrelated() {
+        use std::collections::HashSet;
+        // Episode seeds of 16 training envs x 50 episodes, for run seeds 0-3.
+        let train: Vec<HashSet<u64>> = (0..4u64)
+            .map(|s| (0..16u64).flat_map(|i| (0..50u64).map(move |k| mix(derive_seed(s, TRAIN_STREAMS, i), k))).collect())
+            .collect();
+        for a in 0..4 {
+            for b in a + 1..4 {
+                assert!(train[a].is_disjoint(&train[b]), "run seeds {a} and {b} share training episodes");
+            }
+        }
+        // Evaluation lists (`World.sample_episodes(n, .., seed)`: episode k of
+        // list seed s is mix(s, k)) for list seeds 0-9999 meet no training
+        // episode of these runs.
+        for s in 0..10_000u64 {
+            for k in 0..100u64 {
+                assert!(train.iter().all(|t| !t.contains(&mix(s, k))), "list seed {s} entry {k} is a training episode");
+            }
+        }
+        assert_ne!(derive_seed(0, "train", 1), derive_seed(1, "train", 0));
+        assert_ne!(derive_seed(0, "train", 0), derive_seed(0, "stage_eval", 0));
     }
 
     #[test]

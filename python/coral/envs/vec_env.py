@@ -8,13 +8,14 @@ from typing import Any, Mapping, Sequence
 import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn, VecEnvWrapper
 
-from coral._sim import ConfigError, InputError, World
+from coral._sim import BatchEnv, ConfigError, InputError, World
 from coral.sim.quantities import TRUNCATED
 from coral.sim.layout import action_space
 from coral.rewards.base import RewardArg, release_reward
 from coral.envs.gym_env import build, list_used_up
+from coral.envs.observed import F32, Observer
 
 
 class CoralVecEnv(VecEnv):
@@ -38,7 +39,8 @@ class CoralVecEnv(VecEnv):
         (:func:`coral.rewards.base.default_reward`).
     :param config: environment config (dict or JSON; unknown keys rejected),
         see ``coral.default_config()``.
-    :param seed: base seed; env i samples its episodes from seed + i.
+    :param seed: base seed; env i samples its episodes from its own stream
+        (`coral.derive_seed(seed, "train", i)`), unrelated to other seeds' streams.
     :param threads: worker threads for stepping (0 = all cores).
     :param episodes: episode specs (JSON) to play instead of sampling, each
         once: env i plays a contiguous block of ``(len + i) // n_envs``
@@ -228,3 +230,31 @@ class CoralVecEnv(VecEnv):
     def autopilot_actions(self) -> npt.NDArray[np.float32]:
         """The reference autopilot's actions for the current state."""
         return self.sim.autopilot_actions().copy()
+
+
+def observation_space(dim: int) -> gym.spaces.Box:
+    return gym.spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+
+
+class ObservedVecEnv(VecEnvWrapper):
+    """Replaces a :class:`coral.envs.CoralVecEnv`'s observations (and the
+    ``terminal_observation`` of finished episodes) with an observer's."""
+
+    def __init__(self, venv: VecEnv, observer: Observer) -> None:
+        super().__init__(venv, observation_space=observation_space(observer.dim))
+        self.observer = observer
+        self.sim: BatchEnv = venv.sim  # type: ignore[attr-defined]
+
+    def reset(self) -> F32:
+        self.venv.reset()
+        return self.observer(self.sim)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        _, rewards, dones, infos = self.venv.step_wait()
+        obs = self.observer(self.sim)
+        ended = np.flatnonzero(dones)
+        if len(ended):
+            term = self.observer(self.sim, rows=[int(i) for i in ended], terminal=True)
+            for j, i in enumerate(ended):
+                infos[i]["terminal_observation"] = term[j]
+        return obs, rewards, dones, infos

@@ -31,7 +31,7 @@ from typing import Any, Sequence
 
 from coral import __version__
 from coral._sim import ConfigError, EpisodeError, World, town_presets
-from coral.common.atomic import write_bytes, write_json, write_jsonl, write_text
+from coral.common.atomic import file_sha256, write_bytes, write_json, write_jsonl, write_text
 from coral.sim.quantities import REASONS
 from coral.evaluation.protocol import Policy, episode_info, evaluate, load_episode_list, save_episode_list, sample_episode_list
 from coral.sim.maps import load_world
@@ -76,14 +76,6 @@ def list_sha256(episodes: Sequence[str]) -> str:
     for e in episodes:
         h.update(e.encode())
         h.update(b"\n")
-    return h.hexdigest()
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
     return h.hexdigest()
 
 
@@ -133,7 +125,9 @@ def _settings(req: EvalRequest) -> dict[str, Any]:
         "coral_version": __version__,
         "policy": req.policy_label,
         "model": str(req.model) if req.model is not None else None,
-        "model_sha256": file_sha256(req.model / "model.zip") if req.model is not None else None,
+        # An exported policy (coral.export.runtime.OnnxPolicy) brings its file's hash.
+        "model_sha256": (file_sha256(req.model / "model.zip") if req.model is not None
+                         else getattr(req.policy, "sha256", None)),
         "policy_seed": req.seed if req.policy == "random" else None,
         "stage": req.stage,
         "stage_params": req.stage_params,

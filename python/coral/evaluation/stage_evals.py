@@ -11,8 +11,9 @@ and stage k's off-route criterion, and writes
 episodes).
 
 The episodes of (k, when) come from the seed ``episode_seed(seed, k,
-when)``, so the systems compared in one table meet the same routes when
-they are trained with the same seed.
+when)``, a stream of their own, so the systems compared in one table meet
+the same routes when they are trained with the same seed, and no stage
+evaluation episode is a training episode.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Mapping
 
-from coral._sim import ConfigError, World
+from coral._sim import ConfigError, World, derive_seed
 from coral.common.atomic import write_jsonl
 from coral.evaluation.protocol import Policy, evaluate, sample_episode_list
 
@@ -36,8 +37,10 @@ def stage_eval_path(run_dir: str | Path, stage: int, when: str) -> Path:
 
 
 def episode_seed(seed: int, stage: int, when: str) -> int:
-    """Sampling seed of the (stage, when) episode list of a run seed."""
-    return 1000 * seed + 10 * stage + WHEN.index(when)
+    """Sampling seed of the (stage, when) episode list of a run seed: its
+    own derived stream, unrelated to the run's training episodes, to other
+    run seeds' lists and to the seeds `coral eval --seed` samples from."""
+    return derive_seed(seed, "stage_eval", 10 * stage + WHEN.index(when))
 
 
 def record_stage_eval(run_dir: str | Path, policy: Policy, world: World, stage: int, when: str,

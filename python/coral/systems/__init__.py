@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from coral._sim import ConfigError
 from coral.systems import coral, curla_ppo, e2e_ppo
-from coral.systems.base import SYSTEM_FILE, VAE_FILE, ModelSystem, Observer, ObservedVecEnv, System
+from coral.systems.base import SYSTEM_FILE, VAE_FILE, ModelSystem, Observer, System
 from coral.systems.camera import AuxScales, CameraSystem, LatentObserver
 from coral.systems.coral import SimObserver
 
@@ -30,4 +30,4 @@ def get_system(name: str) -> System:
 
 
 __all__ = ["REGISTRY", "SYSTEMS", "SYSTEM_FILE", "VAE_FILE", "AuxScales", "CameraSystem", "LatentObserver",
-           "ModelSystem", "ObservedVecEnv", "Observer", "SimObserver", "System", "get_system"]
+           "ModelSystem", "Observer", "SimObserver", "System", "get_system"]

@@ -18,21 +18,19 @@ import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Protocol
 
-import gymnasium as gym
-import numpy as np
-import numpy.typing as npt
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvStepReturn, VecEnvWrapper
 
-from coral._sim import BatchEnv, ConfigError
+from coral._sim import ConfigError
+from coral.envs.observed import Observer
 from coral.rewards.base import RewardFn
 from coral.sim.layout import ObservationLayout
 
 if TYPE_CHECKING:
-    from coral.config import Config
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-F32 = npt.NDArray[np.float32]
+if TYPE_CHECKING:
+    from coral.config import Config
 
 #: The file, next to model.zip, that says which system a model is and how
 #: to build its observations.
@@ -50,42 +48,6 @@ class StageClock(Protocol):
     def reward_stage(self, step: int) -> int: ...
 
     def rule_ramp(self, step: int) -> float: ...
-
-
-class Observer(Protocol):
-    """Policy observations from a batch env's current arrays."""
-
-    dim: int
-
-    def __call__(self, sim: BatchEnv, rows: Sequence[int] | None = None, terminal: bool = False) -> F32: ...
-
-
-def observation_space(dim: int) -> gym.spaces.Box:
-    return gym.spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
-
-
-class ObservedVecEnv(VecEnvWrapper):
-    """Replaces a :class:`coral.envs.CoralVecEnv`'s observations (and the
-    ``terminal_observation`` of finished episodes) with an observer's."""
-
-    def __init__(self, venv: VecEnv, observer: Observer) -> None:
-        super().__init__(venv, observation_space=observation_space(observer.dim))
-        self.observer = observer
-        self.sim: BatchEnv = venv.sim  # type: ignore[attr-defined]
-
-    def reset(self) -> F32:
-        self.venv.reset()
-        return self.observer(self.sim)
-
-    def step_wait(self) -> VecEnvStepReturn:
-        _, rewards, dones, infos = self.venv.step_wait()
-        obs = self.observer(self.sim)
-        ended = np.flatnonzero(dones)
-        if len(ended):
-            term = self.observer(self.sim, rows=[int(i) for i in ended], terminal=True)
-            for j, i in enumerate(ended):
-                infos[i]["terminal_observation"] = term[j]
-        return obs, rewards, dones, infos
 
 
 @dataclass
@@ -165,6 +127,8 @@ class System:
 
     def observe(self, vec: VecEnv, observer: Observer) -> VecEnv:
         """The VecEnv PPO trains on: ``vec`` with the observer's observations."""
+        from coral.envs.vec_env import ObservedVecEnv
+
         return ObservedVecEnv(vec, observer)
 
     # -- saved models -----------------------------------------------------------

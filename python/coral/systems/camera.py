@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any, Protocol, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -25,7 +25,8 @@ import numpy.typing as npt
 from coral._sim import BatchEnv, ConfigError
 from coral.sim.layout import ObservationLayout
 from coral.sim.quantities import QUANTITY
-from coral.systems.base import F32, VAE_FILE, ModelSystem, Observer, System
+from coral.envs.observed import F32
+from coral.systems.base import VAE_FILE, ModelSystem, Observer, System
 
 if TYPE_CHECKING:
     from coral.config import Config
@@ -46,14 +47,41 @@ class AuxScales:
     lane_heading_deg: float
 
 
-class LatentObserver:
-    """A camera baseline: [VAE mean of the camera frame, auxiliary vehicle
-    state, route block]."""
+class FrameEncoder(Protocol):
+    """The image part of a camera baseline's observation: ``(n, H, W)``
+    class-id frames -> ``(n, dim)`` float32."""
 
-    def __init__(self, system: str, aux: Sequence[str], vae: Any, layout: ObservationLayout,
-                 scales: AuxScales | None = None) -> None:
+    dim: int
+
+    def __call__(self, frames: npt.NDArray[np.uint8]) -> F32: ...
+
+
+class VaeEncoder:
+    """The frozen VAE's latent mean (the baselines' observation)."""
+
+    def __init__(self, vae: Any) -> None:
         from coral.vae import encode
 
+        self.vae = vae
+        self._encode = encode
+        self.dim = int(vae.latent_dim)
+
+    def __call__(self, frames: npt.NDArray[np.uint8]) -> F32:
+        return self._encode(self.vae, frames)
+
+
+class LatentObserver:
+    """A camera baseline: [VAE mean of the camera frame, auxiliary vehicle
+    state, route block].
+
+    ``encoder`` replaces the VAE for the image part (``vae`` may then be
+    None): :mod:`coral.export.runtime` passes the frames themselves to an
+    ONNX graph that holds the encoder, with the rest built here as in
+    training.
+    """
+
+    def __init__(self, system: str, aux: Sequence[str], vae: Any, layout: ObservationLayout,
+                 scales: AuxScales | None = None, encoder: FrameEncoder | None = None) -> None:
         if layout.n_lidar != 0:
             raise ConfigError(f"{system}: the baselines run without LiDAR (lidar.n_bins 0), got {layout.n_lidar}")
         unknown = sorted(set(aux) - set(AUX_FIELDS))
@@ -63,7 +91,7 @@ class LatentObserver:
             raise ConfigError(f"{system} needs the auxiliary-state normalizers (AuxScales)")
         self.system = system
         self.vae = vae
-        self._encode = encode
+        self.encoder: FrameEncoder = encoder if encoder is not None else VaeEncoder(vae)
         self.aux = tuple(aux)
         self.scales = scales
         self.route = layout.stream("route")
@@ -71,7 +99,7 @@ class LatentObserver:
         self.steer = layout.field("steer").start
         self.throttle = layout.field("throttle").start
         self.speed_scale = float(next(f["scale"] for f in layout.fields if f["name"] == "speed"))
-        self.latent = int(vae.latent_dim)
+        self.latent = self.encoder.dim
         self.dim = self.latent + len(self.aux) + (self.route.stop - self.route.start)
 
     def __call__(self, sim: BatchEnv, rows: Sequence[int] | None = None, terminal: bool = False) -> F32:
@@ -82,7 +110,7 @@ class LatentObserver:
         out = np.empty((len(idx), self.dim), dtype=np.float32)
         if len(idx) == 0:
             return out
-        out[:, : self.latent] = self._encode(self.vae, frames[idx])
+        out[:, : self.latent] = self.encoder(frames[idx])
         o = obs[idx]
         speed = o[:, self.speed] * self.speed_scale
         lane_off = q[idx, QUANTITY["lane_offset"]].astype(np.float32)

@@ -6,15 +6,15 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Sequence
 
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
-
 from coral._sim import BatchEnv
 from coral.rewards.stage_aware import StageAwareReward
 from coral.sim.layout import ObservationLayout
-from coral.systems.base import F32, ModelSystem, Observer, StageClock, System
-from coral.systems.multistream import policy_kwargs
+from coral.envs.observed import F32
+from coral.systems.base import ModelSystem, Observer, StageClock, System
 
 if TYPE_CHECKING:
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
     from coral.config import Config
 
 
@@ -56,6 +56,8 @@ class CoralSystem(System):
         reward.set_stage(cur.reward_stage(step), cur.rule_ramp(step))
 
     def policy_kwargs(self, cfg: Config, layout: ObservationLayout) -> dict[str, Any]:
+        from coral.systems.multistream import policy_kwargs  # torch: only when training
+
         return policy_kwargs(cfg.policy, layout)
 
     def observer(self, cfg: Config, layout: ObservationLayout, vae: Any | None) -> Observer:

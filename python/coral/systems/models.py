@@ -56,7 +56,12 @@ class LoadedPolicy:
 
 def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:
     """The deterministic policy of a saved model (a run directory or a
-    checkpoint directory)."""
+    checkpoint directory).
+
+    Security: ``PPO.load`` and ``vecnormalize.pkl`` unpickle, and unpickling
+    runs whatever code the files hold; load only models you trust. A policy
+    exported by ``coral export`` plays without pickle
+    (:func:`coral.export.runtime.load_onnx_policy`)."""
     import pickle
 
     from stable_baselines3 import PPO
