@@ -283,6 +283,10 @@ def test_cli_eval_end_to_end(tmp_path: Path) -> None:
     csv_lines = (out / "summary.csv").read_text().splitlines()
     assert csv_lines[0].startswith("map,world,success_pct") and len(csv_lines) == 3
     assert json.loads((out / "eval.json").read_text())["stage_params"] == stage_params(4)
+    prov = json.loads((out / "eval.json").read_text())["provenance"]
+    assert {"commit", "dirty", "coral_version", "cpu_isa", "sim_threads"} <= set(prov)
+    summary = json.loads((out / "summary.json").read_text())
+    assert all(len(m["world_sha256"]) == 64 for m in summary["maps"])
 
 
 def test_cli_eval_rerun_does_not_redo(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

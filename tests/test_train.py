@@ -98,3 +98,29 @@ def test_default_run_dir_names_a_tuned_config() -> None:
         "runs/coral-governor-grid-seed1")
     assert default_run_dir("e2e_ppo", str(configs / "coral-governor.toml"), "grid", 0) == Path(
         "runs/e2e_ppo-coral-governor-grid-seed0")
+
+
+@pytest.mark.parametrize("extra, field", [
+    (["--seed", "7"], "seed"),
+    (["--map", "grid"], "map"),
+    (["--steps", "10240"], "total_steps"),
+    (["--envs", "8"], "n_envs"),
+    (["--set", "ppo.learning_rate=0.5"], "ppo.learning_rate"),
+    (["--system", "e2e_ppo", "--vae", "x.pt"], "system"),
+])
+def test_resume_refuses_settings_that_differ_from_the_run(run_dir: Path, tmp_path: Path, extra: list[str], field: str,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "r"
+    shutil.copytree(run_dir, out)
+    before = (out / "run.json").read_text()
+    assert main(["train", "--out", str(out), "--resume", "--quiet", *extra]) == 2
+    err = capsys.readouterr().err
+    assert field in err and "the run" in err, err
+    assert (out / "run.json").read_text() == before
+
+
+def test_run_json_records_provenance(run_dir: Path) -> None:
+    p = json.loads((run_dir / "run.json").read_text())["provenance"]
+    assert set(p) >= {"commit", "dirty", "coral_version", "torch", "torch_threads", "sim_threads", "cpu_isa",
+                      "world", "world_sha256"}
+    assert p["world"] == "compact-0" and len(p["world_sha256"]) == 64 and p["torch_threads"] >= 1

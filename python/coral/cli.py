@@ -58,13 +58,24 @@ def default_run_dir(system: str, config: str | None, map_spec: str, seed: int) -
 
 def _train(args: argparse.Namespace) -> int:
     from coral.config import load_config
-    from coral.training.train import RunSpec, train
+    from coral.training.train import RunSpec, resume_spec, train
 
-    cfg = load_config(args.config, dict(args.set or []))
-    out = Path(args.out) if args.out else default_run_dir(args.system, args.config, args.map, args.seed)
-    final = train(RunSpec(config=cfg, map=args.map, out=out, seed=args.seed, total_steps=args.steps,
-                          n_envs=args.envs, resume=args.resume, progress=not args.quiet, system=args.system,
-                          vae=Path(args.vae) if args.vae else None))
+    system = args.system if args.system is not None else "coral"
+    map_spec = args.map if args.map is not None else DEFAULT_PRESET
+    seed = args.seed if args.seed is not None else 0
+    out = Path(args.out) if args.out else default_run_dir(system, args.config, map_spec, seed)
+    vae = Path(args.vae) if args.vae else None
+    given_config = args.config is not None or bool(args.set)
+    cfg = load_config(args.config, dict(args.set or [])) if given_config or not args.resume else None
+    if args.resume:
+        # The run's own settings; any given here must equal them.
+        spec = resume_spec(out, map=args.map, seed=args.seed, system=args.system, n_envs=args.envs,
+                           total_steps=args.steps, config=cfg, vae=vae, progress=not args.quiet)
+    else:
+        assert cfg is not None
+        spec = RunSpec(config=cfg, map=map_spec, out=out, seed=seed, total_steps=args.steps, n_envs=args.envs,
+                       progress=not args.quiet, system=system, vae=vae)
+    final = train(spec)
     print(f"model: {final}")
     return 0
 
@@ -426,14 +437,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train a CORAL policy (PPO, stage-aware reward, five-stage curriculum)")
     t.add_argument("--config", default=None, help="TOML config (default: configs/coral.toml, the paper's)")
-    t.add_argument("--map", default=DEFAULT_PRESET, help="built-in town (name or name:seed) or .xodr path")
+    t.add_argument("--map", default=None, help=f"built-in town (name or name:seed) or .xodr path (default "
+                   f"{DEFAULT_PRESET}; with --resume: the run's)")
     t.add_argument("--steps", type=_positive_int, default=None, help="total environment steps (default: config, 500k)")
-    t.add_argument("--seed", type=int, default=0, help="training seed")
+    t.add_argument("--seed", type=int, default=None, help="training seed (default 0; with --resume: the run's)")
     t.add_argument("--envs", type=int, default=None, help="parallel environments (must divide 2048)")
     t.add_argument("--out", default=None, help="run directory (default: runs/<system>-<map>-seed<seed>; a config "
                    "other than configs/coral.toml adds its name: runs/coral-governor-<map>-seed<seed>)")
-    t.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
-    t.add_argument("--system", default="coral", choices=SYSTEMS,
+    t.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its newest checkpoint, with the run's settings (run.json, "
+                        "config.json): options given must equal them")
+    t.add_argument("--system", default=None, choices=SYSTEMS,
                    help="coral (default), or a camera baseline of the paper: e2e_ppo, curla_ppo")
     t.add_argument("--vae", default=None, metavar="VAE.pt",
                    help="frozen VAE of a camera baseline (`coral vae train`; latent 95 for e2e_ppo, 64 for curla_ppo)")

@@ -437,6 +437,15 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     return cfg
 
 
+def config_from_dict(data: dict[str, Any], source: str) -> Config:
+    """A configuration as a run recorded it (``config.json``: the config as
+    read, base merged and overrides applied), checked like a TOML file;
+    ``source`` names it in errors."""
+    cfg: Config = _build(Config, data, "", source)
+    _validate(cfg, source)
+    return cfg
+
+
 def as_dict(c: Config) -> dict[str, Any]:
     return dataclasses.asdict(c)
 

@@ -31,6 +31,7 @@ from typing import Any, Sequence
 
 from coral import __version__
 from coral._sim import ConfigError, EpisodeError, World, town_presets
+from coral.common.provenance import provenance, world_hash
 from coral.common.atomic import file_sha256, write_bytes, write_json, write_jsonl, write_text
 from coral.sim.quantities import REASONS
 from coral.evaluation.protocol import Policy, episode_info, evaluate, load_episode_list, save_episode_list, sample_episode_list
@@ -236,6 +237,7 @@ def eval_map(req: EvalRequest, spec: str, say: Progress) -> dict[str, Any]:
         "map": label,
         "spec": spec,
         "world": world.name,
+        "world_sha256": world_hash(world),
         "episodes_file": f"{label}/{EPISODES_FILE}",
         "results_file": f"{label}/{RESULTS_FILE}",
         "list_sha256": list_sha256(episodes),
@@ -256,6 +258,9 @@ def run_eval(req: EvalRequest) -> dict[str, Any]:
     settings = _settings(req)
     if not req.redo:
         _check_settings(req.out, settings)
+    # What decided the floats (not part of the identity: a resumed
+    # evaluation on another machine records where it was finished).
+    settings["provenance"] = provenance(sim_threads=req.threads)
     write_json(req.out / EVAL_FILE, settings)
     if req.run_json is not None:
         write_bytes(req.out / RUN_FILE, req.run_json.read_bytes())

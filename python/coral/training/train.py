@@ -31,7 +31,8 @@ from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 from coral.common import atomic
 from coral._sim import ConfigError
-from coral.config import Config, as_dict
+from coral.common.provenance import provenance, world_hash
+from coral.config import Config, as_dict, config_from_dict, load_config
 from coral.training.curriculum import Curriculum
 from coral.sim.maps import load_world
 from coral.envs.vec_env import CoralVecEnv
@@ -71,6 +72,84 @@ def env_config(cfg: Config, stage: dict[str, Any], system: System | str = "coral
     }
 
 
+def _config_diff(a: Any, b: Any, prefix: str = "") -> str | None:
+    """The first dotted key where two config dicts differ (None: equal)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if k == "source" and not prefix:
+                continue  # where the file was read from, not what it says
+            d = _config_diff(a.get(k), b.get(k), f"{prefix}{k}.")
+            if d is not None:
+                return d
+        return None
+    return None if a == b else prefix.rstrip(".")
+
+
+def _same_map(a: str, b: str) -> bool:
+    """Map arguments naming the same map: equal, or .xodr paths to the same
+    file name (the run may have been started from another directory or
+    machine; the world hash in run.json is checked once it is loaded)."""
+    if a.lower().endswith(".xodr") and b.lower().endswith(".xodr"):
+        return Path(a).resolve() == Path(b).resolve() or Path(a).name == Path(b).name
+    return a == b
+
+
+def recorded_config(path: Path) -> dict[str, Any]:
+    """A run's config.json; runs recorded before the vehicle model was a
+    config key were trained on the kinematic car."""
+    data: dict[str, Any] = json.loads(path.read_text())
+    data.setdefault("vehicle", {"model": "kinematic"})
+    return data
+
+
+def check_resume(out: Path, run: RunSpec, cfg: Config, total: int, n_envs: int) -> None:
+    """A resumed run must be the run in ``out``: the map, seed, system,
+    parallel envs, budget and every config value must equal what it was
+    started with (run.json, config.json), or the continued run and its
+    records would disagree about what was trained. The error names the
+    first setting that differs. A larger budget is refused too: the
+    curriculum's stage boundaries scale with the budget, so extending it
+    would move stages the run has already passed."""
+    meta = json.loads((out / "run.json").read_text())
+    recorded = {"map": meta.get("map_spec"), "seed": meta.get("seed"), "system": meta.get("system", "coral"),
+                "n_envs": meta.get("n_envs"), "total_steps": meta.get("total_steps")}
+    given = {"map": run.map, "seed": run.seed, "system": run.system, "n_envs": n_envs, "total_steps": total}
+    flags = {"map": "--map", "seed": "--seed", "system": "--system", "n_envs": "--envs", "total_steps": "--steps"}
+    for key, was in recorded.items():
+        now = given[key]
+        same = _same_map(str(now), str(was)) if key == "map" and was is not None else now == was
+        if was is not None and not same:
+            raise ConfigError(f"{out}: --resume with {key} = {now!r}, but the run was started with {was!r}; a resumed "
+                              f"run takes its settings from the run (leave {flags[key]} out)")
+    stored = out / "config.json"
+    if stored.is_file():
+        diff = _config_diff(recorded_config(stored), as_dict(cfg))
+        if diff is not None:
+            raise ConfigError(f"{out}: --resume with a config that differs from the run's at {diff!r} "
+                              f"({stored}); a resumed run takes its config from the run (leave --config and --set out)")
+
+
+def resume_spec(out: Path, *, map: str | None = None, seed: int | None = None, system: str | None = None,
+                n_envs: int | None = None, total_steps: int | None = None, config: Config | None = None,
+                vae: Path | None = None, progress: bool = True) -> RunSpec:
+    """The :class:`RunSpec` that resumes the run in ``out``: every setting
+    not given (None) is the run's own (run.json, config.json); given ones
+    are checked by :func:`check_resume` when training starts."""
+    p = out / "run.json"
+    if not p.is_file():
+        raise FileNotFoundError(f"--resume: no run in {out} (no run.json)")
+    meta = json.loads(p.read_text())
+    if config is None:
+        stored = out / "config.json"
+        config = config_from_dict(recorded_config(stored), str(stored)) if stored.is_file() else load_config()
+    return RunSpec(config=config, map=map if map is not None else str(meta["map_spec"]),
+                   out=out, seed=seed if seed is not None else int(meta["seed"]),
+                   total_steps=total_steps if total_steps is not None else meta.get("total_steps"),
+                   n_envs=n_envs if n_envs is not None else meta.get("n_envs"), resume=True,
+                   system=system if system is not None else str(meta.get("system", "coral")), progress=progress,
+                   vae=vae)
+
+
 def _latest_checkpoint(out: Path) -> Path | None:
     best: tuple[int, Path] | None = None
     for d in (out / "checkpoints").glob("step_*"):
@@ -104,9 +183,7 @@ def train(run: RunSpec) -> Path:
     if not run.resume and (out / "run.json").exists():
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     if ckpt is not None:
-        prev = json.loads((out / "run.json").read_text()).get("system", "coral")
-        if prev != system.name:
-            raise ConfigError(f"{out}: a run of system {prev!r}; resuming it as --system {system.name} is not possible")
+        check_resume(out, run, cfg, total, n_envs)
         if system.needs_vae and run.vae is None and (ckpt / VAE_FILE).is_file():
             run.vae = ckpt / VAE_FILE
     if system.needs_vae and run.vae is None:
@@ -117,6 +194,11 @@ def train(run: RunSpec) -> Path:
     cur = Curriculum.from_config(cfg, total, red_light_end=system.red_light_end(cfg))
 
     world = load_world(run.map)
+    if ckpt is not None:
+        was = json.loads((out / "run.json").read_text()).get("provenance", {}).get("world_sha256")
+        if was is not None and was != world_hash(world):
+            raise ConfigError(f"{out}: --resume on map {run.map!r}, whose lanes or scene differ from the map the run "
+                              "was started on (world_sha256 in run.json)")
     start_step = 0
     if ckpt is not None:
         state = json.loads((ckpt / STATE_FILE).read_text())
@@ -174,6 +256,7 @@ def train(run: RunSpec) -> Path:
             "vehicle_model": cfg.vehicle.model,
             "config": cfg.source, "stage_starts": list(cur.starts),
             "vae": str(run.vae) if run.vae is not None else None,
+            "provenance": provenance(world, sim_threads=cfg.train.sim_threads),
         }
         atomic.write_text(out / "run.json", json.dumps(meta, indent=2) + "\n")
         if Path(cfg.source).is_file():
