@@ -110,6 +110,11 @@ def _policy(args: argparse.Namespace) -> tuple[Any, str, Path | None, Path | Non
         return "autopilot", "autopilot", None, None, None
     if args.random:
         return "random", "random", None, None, None
+    if getattr(args, "constant", None) is not None:
+        from coral.evaluation.protocol import ConstantPolicy
+
+        const = ConstantPolicy(args.constant)
+        return const, const.label, None, None, None
     if getattr(args, "onnx", None):
         from coral.export.runtime import load_onnx_policy
 
@@ -137,6 +142,8 @@ def _add_policy_flags(p: argparse.ArgumentParser, onnx: bool = False) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--autopilot", action="store_true", help="the simulator's reference autopilot")
     g.add_argument("--random", action="store_true", help="uniform random actions (seeded by --seed)")
+    g.add_argument("--constant", nargs="?", type=float, const=0.5, default=None, metavar="THROTTLE",
+                   help="one fixed action: steer 0, throttle THROTTLE (default 0.5), brake 0 (a trivial baseline)")
     g.add_argument("--model", metavar="RUN_OR_CHECKPOINT_DIR",
                    help="a trained model: a run directory (its final/) or a directory holding model.zip; "
                         + UNPICKLE_WARNING.replace("%", "%%"))

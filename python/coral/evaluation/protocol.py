@@ -33,8 +33,12 @@ from coral.systems.models import PolicyFn
 #: The repository's paper configuration (per-stage settings).
 PAPER_CONFIG = DEFAULT_CONFIG
 
-#: A policy: a :data:`coral.systems.models.PolicyFn`, or "autopilot" / "random".
+#: A policy: a :data:`coral.systems.models.PolicyFn` (e.g. a :class:`ConstantPolicy`),
+#: or "autopilot" / "random" / "constant" (the constant policy at its default throttle).
 Policy = Union[PolicyFn, str]
+
+#: The built-in policies :func:`evaluate` takes by name.
+BUILTIN_POLICIES = ("autopilot", "random", "constant")
 
 #: Called with (episodes finished, episodes to play).
 ProgressFn = Callable[[int, int], None]
@@ -175,6 +179,35 @@ class RandomPolicy:
         self.rngs.pop(idx, None)
 
 
+class ConstantPolicy:
+    """The same action every step: steer 0, ``throttle`` (default 0.5),
+    brake 0. A trivial row for every table: on the grid town's Stage-4
+    lists it already reaches a third of the goals, so a learned policy must
+    beat it, not only the random one. Deterministic; needs no observation
+    (:func:`evaluate` does not compute them for it)."""
+
+    DEFAULT_THROTTLE = 0.5
+
+    def __init__(self, throttle: float = DEFAULT_THROTTLE) -> None:
+        t = float(throttle)
+        if not (ACTION_LOW[1] <= t <= ACTION_HIGH[1]):
+            raise ConfigError(f"constant policy: throttle {throttle!r} is not in [{ACTION_LOW[1]:g}, "
+                              f"{ACTION_HIGH[1]:g}]")
+        self.throttle = t
+        self.action = np.array([0.0, t, 0.0], dtype=np.float32)
+
+    @property
+    def label(self) -> str:
+        """The policy's name in eval.json and the tables: ``constant 0.5``."""
+        return f"constant {self.throttle:g}"
+
+    def actions(self, n: int) -> npt.NDArray[np.float32]:
+        return np.ascontiguousarray(np.tile(self.action, (n, 1)))
+
+    def __call__(self, obs: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        return self.actions(int(np.shape(obs)[0]))
+
+
 def evaluate(
     policy: Policy,
     world: World,
@@ -194,8 +227,9 @@ def evaluate(
 
     :param policy: a :data:`coral.systems.models.PolicyFn` (float32 observations
         ``(n, obs_dim)`` -> actions ``(n, 3)``, deterministic), ``"autopilot"``
-        (the simulator's reference driver) or ``"random"`` (uniform in the
-        action box, seeded by ``seed`` and each episode's index).
+        (the simulator's reference driver), ``"random"`` (uniform in the
+        action box, seeded by ``seed`` and each episode's index),
+        ``"constant"`` or a :class:`ConstantPolicy` (one fixed action).
     :param world: the map the episodes were sampled on.
     :param episodes: episode specs (JSON), e.g. from :func:`load_episode_list`.
     :param stage: StageParams dict whose off-route criterion defines P_off
@@ -226,8 +260,10 @@ def evaluate(
     for k, info in enumerate(infos):
         if info["map"] != world.name:
             raise EpisodeError(f"episode {idx[k]}: sampled on map {info['map']!r}, evaluating on {world.name!r}")
-    if isinstance(policy, str) and policy not in ("autopilot", "random"):
-        raise ConfigError(f"policy {policy!r}: expected a policy function, 'autopilot' or 'random'")
+    if isinstance(policy, str) and policy not in BUILTIN_POLICIES:
+        raise ConfigError(f"policy {policy!r}: expected a policy function, 'autopilot', 'random' or 'constant'")
+    if policy == "constant":
+        policy = ConstantPolicy()
     n = max(1, min(int(n_envs), len(eps)))
     # A system-aware policy (coral.systems.models.load_policy) brings its observer
     # and the env keys it needs (LiDAR bins, camera, extra terminations).
@@ -235,6 +271,7 @@ def evaluate(
     cfg = eval_config(stage, {**getattr(policy, "env_config", {}), **dict(config or {})})
     env = BatchEnv(world, n, json.dumps(cfg), seed=seed, threads=threads, episodes=eps)
     rand = RandomPolicy(seed) if policy == "random" else None
+    const = policy if isinstance(policy, ConstantPolicy) else None
     # playing[i]: the list position env i is playing (None once idle).
     playing: list[int | None] = env.list_index()
     results: dict[int, dict[str, Any]] = {}
@@ -245,6 +282,9 @@ def evaluate(
             actions = env.autopilot_actions()
         elif rand is not None:
             actions = rand.actions([idx[p] if p is not None else None for p in playing])
+        elif const is not None:
+            actions = const.actions(n)
+            actions[[i for i, p in enumerate(playing) if p is None]] = 0.0  # idle envs: zeros, as for a PolicyFn
         else:
             assert callable(policy)
             live = [i for i, p in enumerate(playing) if p is not None]

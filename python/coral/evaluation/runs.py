@@ -10,7 +10,8 @@ Layout of an evaluation directory ``DIR`` (all files written atomically)::
     DIR/<map>/episodes.jsonl   the episode list played (JSON Lines; replay it
                                with --episodes)
     DIR/<map>/results.jsonl    one result per episode, sorted by index
-    DIR/summary.json           settings + per-map metrics (coral.evaluation.metrics)
+    DIR/summary.json           settings + per-map metrics (coral.evaluation.metrics),
+                               also split by route kind (coral.evaluation.route_kinds)
     DIR/summary.csv, summary.md  the cross-town table
 
 A rerun over an existing DIR reads ``results.jsonl`` and plays only the
@@ -33,9 +34,10 @@ from coral import __version__
 from coral._sim import ConfigError, EpisodeError, World, town_presets
 from coral.common.atomic import file_sha256, write_bytes, write_json, write_jsonl, write_text
 from coral.sim.quantities import REASONS
-from coral.evaluation.protocol import Policy, episode_info, evaluate, load_episode_list, save_episode_list, sample_episode_list
+from coral.evaluation.protocol import ConstantPolicy, Policy, episode_info, evaluate, load_episode_list, save_episode_list, sample_episode_list
 from coral.sim.maps import load_world
 from coral.evaluation.metrics import COLUMNS, summarize
+from coral.evaluation.route_kinds import summarize_by_route_kind
 from coral.common.progress import Progress
 from coral.evaluation.tables import Column, Table
 
@@ -49,7 +51,7 @@ RESULTS_FILE = "results.jsonl"
 FLUSH_EVERY_S = 5.0
 
 #: Settings that must match for finished results to be reused.
-_IDENTITY_KEYS = ("policy", "model_sha256", "stage_params", "config", "policy_seed")
+_IDENTITY_KEYS = ("policy", "model_sha256", "stage_params", "config", "policy_seed", "constant_throttle")
 
 
 def map_label(spec: str) -> str:
@@ -129,6 +131,9 @@ def _settings(req: EvalRequest) -> dict[str, Any]:
         "model_sha256": (file_sha256(req.model / "model.zip") if req.model is not None
                          else getattr(req.policy, "sha256", None)),
         "policy_seed": req.seed if req.policy == "random" else None,
+        # The constant policy's throttle (steer 0, brake 0); None for other policies.
+        "constant_throttle": (req.policy.throttle if isinstance(req.policy, ConstantPolicy)
+                              else ConstantPolicy.DEFAULT_THROTTLE if req.policy == "constant" else None),
         "stage": req.stage,
         "stage_params": req.stage_params,
         "config": req.config,
@@ -240,6 +245,7 @@ def eval_map(req: EvalRequest, spec: str, say: Progress) -> dict[str, Any]:
         "results_file": f"{label}/{RESULTS_FILE}",
         "list_sha256": list_sha256(episodes),
         "metrics": summarize(results),
+        "by_route_kind": summarize_by_route_kind(results, episodes),
     }
 
 
