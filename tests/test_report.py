@@ -183,7 +183,8 @@ def test_factorial_ablation(tmp_path: Path) -> None:
     ]
     assert t["rows"][0]["route_completion_pct"] == pytest.approx(0.99 * 98 + 0.01 * 50)
     md = (out / "factorial.md").read_text()
-    assert "| Configuration | Reward | Distance | P_succ (%) | P_comp (%) | p (vs Full) |" in md
+    assert ("| Configuration | Reward | Distance | P_succ (%) | P_comp (%) | Fisher p vs Full (pooled, as the paper) "
+            "| McNemar p vs Full (per seed) |") in md
     assert "| Full (CORAL) | ✓ | ✓ | 99.0 | 97.52 | ref. |" in md and "| No curriculum | – | – | 55.0 |" in md
     assert "WARNING" not in md
 

@@ -27,15 +27,25 @@ Tables (each as .md, .csv and .json in the output directory)
 * ``per_stage``: system x stage, from the runs' stage_evals (mid + end
   pooled: 20 episodes per cell at 10 + 10);
 * ``cross_town``: policy x map, from evaluation directories;
+* ``cross_town_route_kinds``: P_succ per route kind (straight / one turn /
+  two+ turns, :mod:`coral.evaluation.route_kinds`) per policy and map, when
+  the summaries carry the split (``coral eval`` writes it);
 * ``factorial``: reward x distance schedule (``--factorial``), P_succ and
-  P_comp, Fisher's exact p of P_succ against the full configuration;
-* ``lidar``: LiDAR bins (``--lidar``), P_succ, P_coll, e_lat, Fisher's
-  exact p against 64 bins.
+  P_comp, the exact McNemar p of each seed against the full configuration's
+  same seed on the shared list (and pooled over seeds), and the paper's
+  Fisher exact p on episodes pooled over seeds;
+* ``lidar``: LiDAR bins (``--lidar``), P_succ, P_coll, e_lat, McNemar and
+  Fisher p against 64 bins.
 
-Runs whose run.json agree on everything but ``seed`` are one configuration;
-with several seeds a cell shows the mean over seeds with its 95 %
-t-interval (``mean ± half-width``), Fisher's test then pools the seeds'
-episodes. ``report.md`` collects every table and the learning-curve PNGs
+Every success rate has its 95 % Wilson interval (over the cell's episodes,
+seeds pooled). Runs whose run.json agree on everything but ``seed`` are one
+configuration; with several seeds a cell shows the mean over seeds with its
+95 % t-interval (``mean ± half-width``) and the interquartile mean of the
+per-seed P_succ (:mod:`coral.evaluation.stats`). Evaluations of the built-in
+policies (autopilot, random, constant THROTTLE) with no run are reference
+rows: last in the cross-town table, and in the ablation tables (given with
+--factorial / --lidar, or as sources replaying the ablation's list).
+``report.md`` collects every table and the learning-curve PNGs
 (``curves/``).
 """
 
@@ -53,6 +63,8 @@ from coral._sim import ConfigError
 from coral.common.atomic import write_text
 from coral.evaluation.runs import RUN_FILE, SUMMARY_FILE, metric_columns, read_jsonl
 from coral.evaluation.metrics import COLUMNS, MeanCI, fisher_exact_p, mean_ci, summarize
+from coral.evaluation.route_kinds import ROUTE_KIND_LABELS, ROUTE_KINDS
+from coral.evaluation.stats import Paired, PairingError, iqm, mcnemar_exact_p, pair_results, pooled_mcnemar_p, wilson_interval
 from coral.evaluation.stage_evals import STAGE_EVALS
 from coral.evaluation.tables import Column, Table, format_p
 
@@ -128,6 +140,24 @@ class Evaluation:
             raise ConfigError(f"{self.path}: an ablation entry must evaluate one map, this one has "
                               f"{', '.join(m['map'] for m in maps)}")
         return dict(maps[0])
+
+    @property
+    def policy(self) -> str:
+        return str(self.summary.get("policy", self.path.name))
+
+    @property
+    def builtin(self) -> bool:
+        """A built-in reference policy (autopilot, random, constant THROTTLE)
+        evaluated with no training run."""
+        return self.run is None and (self.policy in ("autopilot", "random") or self.policy.startswith("constant"))
+
+    def results(self, entry: dict[str, Any]) -> list[dict[str, Any]] | None:
+        """The per-episode results of one map entry (its ``results_file``),
+        None when the directory does not hold them."""
+        f = entry.get("results_file")
+        if not f or not (self.path / f).is_file():
+            return None
+        return read_jsonl(self.path / f)
 
 
 def read_eval(path: str | Path, run: Run | None = None) -> Evaluation:
@@ -258,11 +288,39 @@ def _metric_cells(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
     row["episodes"] = sum(int(s["episodes"]) for s in summaries)
     row["successes"] = sum(int(s["successes"]) for s in summaries)
     row["seeds"] = len(summaries)
+    row.update(_success_stats(row["successes"], row["episodes"], [s["success_pct"] for s in summaries]))
     return row
 
 
+def _success_stats(successes: int, episodes: int, per_seed: Sequence[float | None]) -> dict[str, Any]:
+    """Wilson interval of the pooled success count, IQM of the per-seed
+    success rates (None for one seed)."""
+    w = wilson_interval(successes, episodes).pct()
+    return {"success_wilson": f"{w[0]:.1f}–{w[1]:.1f}" if w else None,
+            "success_wilson_low": w[0] if w else None, "success_wilson_high": w[1] if w else None,
+            "success_iqm": iqm(per_seed) if len(per_seed) > 1 else None}
+
+
+def _wilson_columns() -> list[Column]:
+    return [Column("success_wilson", "P_succ 95 % CI (Wilson)", data=False),
+            Column("success_wilson_low", "success_wilson_low", markdown=False),
+            Column("success_wilson_high", "success_wilson_high", markdown=False)]
+
+
+def _iqm_column() -> Column:
+    return Column("success_iqm", "P_succ IQM", 1)
+
+
 _SEED_NOTE = ("With several seeds per configuration a cell gives the mean over seeds ± the half-width of its 95 % "
-              "t-interval (red lights: mean encounters/violations per seed); Episodes counts all seeds' episodes.")
+              "t-interval (Student t, n−1 degrees of freedom, over the per-seed values; kept rather than a "
+              "percentile bootstrap, which cannot reach beyond the observed values and under-covers at 3–5 seeds); "
+              "red lights: mean encounters/violations per seed; Episodes counts all seeds' episodes. P_succ IQM: "
+              "interquartile mean of the per-seed P_succ (Agarwal et al. 2021), the middle 50 % with fractional "
+              "weights at the quartiles (3 seeds: (x₁ + 4x₂ + x₃)/6; 4 seeds: (x₂ + x₃)/2).")
+
+_WILSON_NOTE = ("P_succ 95 % CI (Wilson): Wilson score interval of the cell's successes over its episodes (%); with "
+                "several seeds the episodes are pooled, so it reflects episode sampling only, not how much the "
+                "seeds differ (that is the ± interval).")
 
 
 # -- tables ---------------------------------------------------------------------------
@@ -293,11 +351,13 @@ def per_stage_table(runs: Sequence[Run], config: str | Path | None = None) -> Ta
             Column("stage_k", "stage", markdown=False)]
     cols += [c for c in metric_columns(with_comp=False, with_counts=False)]
     cols += [Column("episodes", "Episodes"), Column("successes", "successes", markdown=False)]
+    cols += _wilson_columns()
     if multi:
-        cols.append(Column("seeds", "Seeds"))
+        cols += [Column("seeds", "Seeds"), _iqm_column()]
     notes = ["Each cell pools the episodes recorded during training at that stage (10 at its midpoint, 10 after "
              "its completion: RUN/stage_evals/stage{k}_{mid,end}.jsonl). P_off uses the stage's own off-route "
              "criterion, so it compares methods within a stage, not stages with each other."]
+    notes.append(_WILSON_NOTE)
     if multi:
         notes.append(_SEED_NOTE)
     towns = ", ".join(sorted({str(r.info["map"]) for r in runs}))
@@ -313,9 +373,9 @@ def _eval_groups(evals: Sequence[Evaluation]) -> list[tuple[str, list[Evaluation
     for label, rs in run_groups:
         members = [e for e in with_run if e.run is not None and e.run.config_key == rs[0].config_key]
         groups.append((label, members))
-    for e in evals:
-        if e.run is None:
-            groups.append((str(e.summary.get("policy", e.path.name)), [e]))
+    # Reference rows (built-in policies) last.
+    for e in sorted((e for e in evals if e.run is None), key=lambda e: e.builtin):
+        groups.append((e.policy, [e]))
     names = [g[0] for g in groups]
     out = []
     for label, members in groups:
@@ -323,6 +383,26 @@ def _eval_groups(evals: Sequence[Evaluation]) -> list[tuple[str, list[Evaluation
             label = f"{label} [{members[0].path.name}]"
         out.append((label, members))
     return out
+
+
+def _maps_of_group(label: str, members: Sequence[Evaluation]) -> dict[str, list[dict[str, Any]]]:
+    """The map entries of one configuration's evaluations by map (one per seed)."""
+    maps: dict[str, list[dict[str, Any]]] = {}
+    seen: dict[tuple[str, int], Path] = {}
+    for e in members:
+        for m in e.summary["maps"]:
+            if e.run is not None:
+                first = seen.setdefault((m["map"], e.run.seed), e.path)
+                if first != e.path:
+                    raise ConfigError(f"{first} and {e.path}: both evaluate {label} seed {e.run.seed} on "
+                                      f"{m['map']}; pass one of them")
+            maps.setdefault(m["map"], []).append(m)
+    return maps
+
+
+_REFERENCE_NOTE = ("Reference rows (built-in policies, no training): {names}. The autopilot drives the planned route "
+                   "(an upper reference); random draws uniform actions; constant T holds steer 0, throttle T, "
+                   "brake 0 (a learned policy must beat it, not only random).")
 
 
 def cross_town_table(evals: Sequence[Evaluation]) -> Table | None:
@@ -333,33 +413,72 @@ def cross_town_table(evals: Sequence[Evaluation]) -> Table | None:
     rows = []
     multi = False
     for label, members in groups:
-        maps: dict[str, list[dict[str, Any]]] = {}
-        seen: dict[tuple[str, int], Path] = {}
-        for e in members:
-            for m in e.summary["maps"]:
-                if e.run is not None:
-                    first = seen.setdefault((m["map"], e.run.seed), e.path)
-                    if first != e.path:
-                        raise ConfigError(f"{first} and {e.path}: both evaluate {label} seed {e.run.seed} on "
-                                          f"{m['map']}; pass one of them")
-                maps.setdefault(m["map"], []).append(m["metrics"])
-        for name, sums in maps.items():
+        for name, entries in _maps_of_group(label, members).items():
+            sums = [m["metrics"] for m in entries]
             multi |= len(sums) > 1
-            rows.append({"policy": label, "map": name, **_metric_cells(sums)})
+            rows.append({"policy": label, "map": name, "reference": members[0].builtin, **_metric_cells(sums)})
     cols = ([Column("policy", "Policy", align="left")] if len(groups) > 1 else []) + [Column("map", "Town", align="left")]
     cols += metric_columns(with_comp=True, with_counts=False)
     cols += [Column("stuck", "Stuck"), Column("timeout", "Timeout"), Column("episodes", "Episodes"),
              Column("successes", "successes", markdown=False)]
+    cols += _wilson_columns()
     if multi:
-        cols.append(Column("seeds", "Seeds"))
+        cols += [Column("seeds", "Seeds"), _iqm_column()]
+    cols.append(Column("reference", "reference", markdown=False))
     stages = sorted({str(e.summary.get("stage")) for e in evals})
     notes = [f"Every mission at the stage-{'/'.join(stages)} setting; rates in %, e_lat in m, red lights as "
              "encounters/violations. Sources: " + ", ".join(str(e.path) for e in evals) + "."]
     if len(groups) == 1:
         notes.insert(0, f"Policy: {groups[0][0]}.")
+    refs = [label for label, members in groups if members[0].builtin]
+    if refs and len(groups) > 1:
+        notes.append(_REFERENCE_NOTE.format(names=", ".join(refs)))
+    notes.append(_WILSON_NOTE)
     if multi:
         notes.append(_SEED_NOTE)
     return Table("cross_town", "Transfer across towns", cols, rows, notes)
+
+
+def route_kind_table(evals: Sequence[Evaluation]) -> Table | None:
+    """P_succ per route kind (CoRL2017's split) per policy and map, from the
+    summaries' ``by_route_kind``; None when no summary has it."""
+    if not any("by_route_kind" in m for e in evals for m in e.summary["maps"]):
+        return None
+    groups = _eval_groups(evals)
+    rows = []
+    multi = False
+    for label, members in groups:
+        for name, entries in _maps_of_group(label, members).items():
+            if not all("by_route_kind" in m for m in entries):
+                continue
+            multi |= len(entries) > 1
+            row: dict[str, Any] = {"policy": label, "map": name, "seeds": len(entries)}
+            for k in ROUTE_KINDS:
+                sums = [m["by_route_kind"][k] for m in entries]
+                row[f"{k}_success_pct"] = _cell([x["success_pct"] for x in sums])
+                row[f"{k}_successes"] = sum(int(x["successes"]) for x in sums)
+                row[f"{k}_episodes"] = n = sum(int(x["episodes"]) for x in sums)
+                w = wilson_interval(row[f"{k}_successes"], n).pct()
+                row[f"{k}_wilson"] = f"{w[0]:.0f}–{w[1]:.0f}" if w else None
+                row[f"{k}_n"] = f"{row[f'{k}_successes']}/{n}"
+            rows.append(row)
+    if not rows:
+        return None
+    cols = ([Column("policy", "Policy", align="left")] if len(groups) > 1 else []) + [Column("map", "Town", align="left")]
+    for k in ROUTE_KINDS:
+        lab = ROUTE_KIND_LABELS[k]
+        cols += [Column(f"{k}_success_pct", f"{lab} P_succ (%)", 1), Column(f"{k}_n", f"{lab} k/n", data=False),
+                 Column(f"{k}_wilson", f"{lab} 95 % CI", data=False),
+                 Column(f"{k}_successes", f"{k}_successes", markdown=False),
+                 Column(f"{k}_episodes", f"{k}_episodes", markdown=False)]
+    if multi:
+        cols.append(Column("seeds", "Seeds"))
+    notes = ["Routes split as the CoRL2017 CARLA benchmark splits its tasks: Straight (no turn at a junction), One "
+             "turn, Two+ turns (a turn: a junction connector driven left or right; crossing straight on and lane "
+             "changes are none). k/n: successes of episodes of that kind (seeds pooled); 95 % CI: Wilson, %."]
+    if multi:
+        notes.append("P_succ: mean ± 95 % t-interval over seeds.")
+    return Table("cross_town_route_kinds", "Success by route kind", cols, rows, notes)
 
 
 def _list_note(entries: Sequence[tuple[Evaluation, dict[str, Any]]]) -> list[str]:
@@ -372,7 +491,13 @@ def _list_note(entries: Sequence[tuple[Evaluation, dict[str, Any]]]) -> list[str
 
 def _ablation_rows(entries: Sequence[Evaluation], key: Callable[[Run], Any]) -> dict[Any, list[Evaluation]]:
     cells: dict[Any, list[Evaluation]] = {}
+    if all(e.builtin for e in entries):
+        raise ConfigError(f"{entries[0].path}: an ablation entry needs its run: pass RUN:EVAL or put the run's "
+                          f"{RUN_FILE} into {entries[0].path} (evaluations of built-in policies are reference "
+                          "rows beside those of trained models)")
     for e in entries:
+        if e.builtin:
+            continue  # a reference row (see _reference_entries)
         if e.run is None:
             raise ConfigError(f"{e.path}: an ablation entry needs its run: pass RUN:EVAL or put the run's "
                               f"{RUN_FILE} into {e.path}")
@@ -383,6 +508,95 @@ def _ablation_rows(entries: Sequence[Evaluation], key: Callable[[Run], Any]) -> 
             raise ConfigError(f"{', '.join(str(e.path) for e in es)}: several evaluations of one configuration "
                               f"and seed")
     return cells
+
+
+def _reference_entries(entries: Sequence[Evaluation], extra: Sequence[Evaluation]) -> list[Evaluation]:
+    """The built-in policies' evaluations among the ablation entries, and
+    those of ``extra`` (the report's other sources) that replayed the
+    ablation's list (same ``list_sha256``), each once."""
+    refs = [e for e in entries if e.builtin]
+    shas = {m.get("list_sha256") for e in entries if not e.builtin for m in e.summary["maps"]}
+    paths = {e.path.resolve() for e in refs}
+    for e in extra:
+        if (e.builtin and len(e.summary["maps"]) == 1 and e.summary["maps"][0].get("list_sha256") in shas
+                and e.path.resolve() not in paths):
+            refs.append(e)
+            paths.add(e.path.resolve())
+    return refs
+
+
+def _seed_of(e: Evaluation) -> int | None:
+    return e.run.seed if e.run is not None else None
+
+
+def _mcnemar_cells(es: Sequence[Evaluation], ref_es: Sequence[Evaluation] | None, is_ref: bool) -> dict[str, Any]:
+    """Exact McNemar p of a row against the reference row, per seed (seed s
+    against the reference's seed s; a single evaluation on each side, or a
+    built-in policy's one evaluation against every reference seed, pair
+    regardless of seed numbers), and pooled over the seeds' discordant
+    pairs. Pairs need both sides' results.jsonl."""
+    if is_ref:
+        return {"p_mcnemar_text": "ref.", "mcnemar": None, "p_mcnemar_pooled": "ref."}
+    none: dict[str, Any] = {"p_mcnemar_text": None, "mcnemar": None, "p_mcnemar_pooled": None}
+    if not ref_es:
+        return none
+    ref = {_seed_of(e): e for e in ref_es}
+    mine = {_seed_of(e): e for e in es}
+    if len(mine) == 1 and (None in mine or len(ref) == 1):
+        (only,) = mine.values()
+        todo = [(s, only, r) for s, r in sorted(ref.items(), key=lambda x: (x[0] is None, x[0] or 0))]
+    else:
+        todo = [(s, mine[s], ref[s]) for s in sorted(k for k in mine if k is not None) if s in ref]
+    found: list[tuple[int | None, Paired, float]] = []
+    for seed, e, r in todo:
+        ra, rb = r.results(r.single_map()), e.results(e.single_map())
+        if ra is None or rb is None:
+            continue
+        try:
+            pr = pair_results(ra, rb)
+        except PairingError as err:
+            raise ConfigError(f"{r.path} and {e.path}: {err}") from None
+        found.append((seed, pr, mcnemar_exact_p(pr.only_a, pr.only_b)))
+    if not found:
+        return none
+    if len(found) == 1:
+        text = format_p(found[0][2])
+    else:
+        text = ", ".join(f"s{seed}: {format_p(p)}" for seed, _, p in found)
+    pooled = pooled_mcnemar_p([pr for _, pr, _ in found]) if len(found) > 1 else None
+    data = [{"seed": seed, "n": pr.n, "only_ref": pr.only_a, "only_row": pr.only_b, "p": p} for seed, pr, p in found]
+    return {"p_mcnemar_text": text, "mcnemar": data, "p_mcnemar_pooled": pooled}
+
+
+def _test_columns(ref_name: str, multi: bool) -> list[Column]:
+    cols = [Column("p_fisher", f"Fisher p vs {ref_name} (pooled, as the paper)", 2, fmt=format_p),
+            Column("p_mcnemar_text", f"McNemar p vs {ref_name} (per seed)", data=False),
+            Column("mcnemar", "mcnemar", markdown=False)]
+    if multi:
+        cols.append(Column("p_mcnemar_pooled", "McNemar p (seeds pooled)", 2, fmt=format_p))
+    return cols
+
+
+def _test_note(ref_name: str, multi: bool, have_pairs: bool) -> str:
+    note = (f"McNemar p: two-sided exact McNemar test (binomial on the discordant episodes) of each seed against "
+            f"{ref_name}'s same seed on the shared list, episodes matched by list index"
+            + ("; seeds pooled: one exact test over the discordant episodes of all seeds" if multi else "")
+            + ". Fisher p (pooled, as the paper): two-sided Fisher's exact test of the success counts"
+            + (", every seed's episodes pooled as if independent, which ignores the pairing and the variation "
+               "between seeds and so overstates confidence" if multi else "") + ".")
+    if not have_pairs:
+        note += " (McNemar needs each evaluation's results.jsonl; none were found.)"
+    return note
+
+
+def _reference_row(e: Evaluation, ref_es: Sequence[Evaluation] | None, ref: tuple[int, int] | None) -> dict[str, Any]:
+    m = e.single_map()["metrics"]
+    s, n = int(m["successes"]), int(m["episodes"])
+    return {"success_pct": m["success_pct"], "route_completion_pct": m["route_completion_pct"],
+            "collision_pct": m["collision_pct"], "mean_lateral_m": m["mean_lateral_m"],
+            "p_fisher": _fisher_cell(s, n, ref, False), **_mcnemar_cells([e], ref_es, False),
+            "successes": s, "episodes": n, "seeds": 1, "reference": True,
+            **_success_stats(s, n, [m["success_pct"]])}
 
 
 def _others_differ(entries: Sequence[Evaluation], fields: Sequence[str]) -> list[str]:
@@ -402,11 +616,14 @@ def _fisher_cell(succ: int, n: int, ref: tuple[int, int] | None, is_ref: bool) -
     return fisher_exact_p(succ, n, ref[0], ref[1])
 
 
-def factorial_table(entries: Sequence[Evaluation]) -> Table | None:
-    """The factorial ablation of the reward and distance schedules."""
+def factorial_table(entries: Sequence[Evaluation], extra: Sequence[Evaluation] = ()) -> Table | None:
+    """The factorial ablation of the reward and distance schedules; the
+    built-in policies' evaluations among ``entries`` and ``extra`` (on the
+    same list) become reference rows."""
     if not entries:
         return None
     cells = _ablation_rows(entries, lambda r: (bool(r.info["reward_schedule"]), bool(r.info["distance_schedule"])))
+    refs = _reference_entries(entries, extra)
     order = [((True, True), "Full (CORAL)"), ((False, True), "Distance only"), ((True, False), "Reward only"),
              ((False, False), "No curriculum")]
     pooled = {k: _pooled(es) for k, es in cells.items()}
@@ -424,20 +641,29 @@ def factorial_table(entries: Sequence[Evaluation]) -> Table | None:
                      "route_completion_pct": _cell([m["route_completion_pct"] for m in sums]),
                      "collision_pct": _cell([m["collision_pct"] for m in sums]),
                      "p_fisher": _fisher_cell(s, n, ref, key == (True, True)),
-                     "successes": s, "episodes": n, "seeds": len(sums)})
+                     **_mcnemar_cells(cells[key], cells.get((True, True)), key == (True, True)),
+                     "successes": s, "episodes": n, "seeds": len(sums), "reference": False,
+                     **_success_stats(s, n, [m["success_pct"] for m in sums])})
+    for e in refs:
+        rows.append({"configuration": e.policy, "reward": None, "distance": None,
+                     **_reference_row(e, cells.get((True, True)), ref)})
     cols = [Column("configuration", "Configuration", align="left"), Column("reward", "Reward", align="left"),
             Column("distance", "Distance", align="left"), Column("success_pct", "P_succ (%)", 1),
-            Column("route_completion_pct", "P_comp (%)", 2), Column("collision_pct", "P_coll (%)", 1, markdown=False),
-            Column("p_fisher", "p (vs Full)", 2, fmt=format_p), Column("episodes", "Episodes"),
-            Column("successes", "successes", markdown=False)]
+            Column("route_completion_pct", "P_comp (%)", 2), Column("collision_pct", "P_coll (%)", 1, markdown=False)]
+    cols += _test_columns("Full", multi)
+    cols += [Column("episodes", "Episodes"), Column("successes", "successes", markdown=False)]
+    cols += _wilson_columns()
     if multi:
-        cols.append(Column("seeds", "Seeds"))
-    pairs = [(e, e.single_map()) for es in cells.values() for e in es]
+        cols += [Column("seeds", "Seeds"), _iqm_column()]
+    cols.append(Column("reference", "reference", markdown=False))
+    pairs = [(e, e.single_map()) for es in [*cells.values(), refs] for e in es]
     notes = ["✓: the schedule advances through the curriculum stages; –: held at its Stage-4 setting. Final "
-             "checkpoints on one replayed list (" + ", ".join(sorted({m['map'] for _, m in pairs})) + "). "
-             "p: two-sided Fisher's exact test of the success counts against the full configuration"
-             + (" (episodes of all seeds pooled)." if multi else ".")]
+             "checkpoints on one replayed list (" + ", ".join(sorted({m['map'] for _, m in pairs})) + ")."]
+    notes.append(_test_note("Full", multi, any(isinstance(r["mcnemar"], list) for r in rows)))
+    if refs:
+        notes.append(_REFERENCE_NOTE.format(names=", ".join(e.policy for e in refs)))
     notes += _list_note(pairs) + _others_differ(entries, ["system", "lidar_bins", "total_steps", "map", "config"])
+    notes.append(_WILSON_NOTE)
     if multi:
         notes.append(_SEED_NOTE)
     return Table("factorial", "Factorial ablation of the training schedule", cols, rows, notes)
@@ -448,11 +674,13 @@ def _pooled(es: Sequence[Evaluation]) -> tuple[int, int]:
     return sum(int(m["successes"]) for m in ms), sum(int(m["episodes"]) for m in ms)
 
 
-def lidar_table(entries: Sequence[Evaluation]) -> Table | None:
-    """The LiDAR ablation: bins, angular resolution, observation size."""
+def lidar_table(entries: Sequence[Evaluation], extra: Sequence[Evaluation] = ()) -> Table | None:
+    """The LiDAR ablation: bins, angular resolution, observation size; the
+    built-in policies' evaluations become reference rows."""
     if not entries:
         return None
     cells = _ablation_rows(entries, lambda r: int(r.info["lidar_bins"]))
+    refs = _reference_entries(entries, extra)
     pooled = {k: _pooled(es) for k, es in cells.items()}
     ref = pooled.get(64)
     rows = []
@@ -468,21 +696,31 @@ def lidar_table(entries: Sequence[Evaluation]) -> Table | None:
                      "collision_pct": _cell([m["collision_pct"] for m in sums]),
                      "mean_lateral_m": _cell([m["mean_lateral_m"] for m in sums]),
                      "p_fisher": _fisher_cell(s, n, ref, bins == 64),
-                     "successes": s, "episodes": n, "seeds": len(sums)})
+                     **_mcnemar_cells(cells[bins], cells.get(64), bins == 64),
+                     "successes": s, "episodes": n, "seeds": len(sums), "reference": False,
+                     **_success_stats(s, n, [m["success_pct"] for m in sums])})
+    for e in refs:
+        rows.append({"bins": e.policy, "n_bins": None, "ang_res": None, "ang_res_deg": None, "obs_dim": None,
+                     **_reference_row(e, cells.get(64), ref)})
     cols = [Column("bins", "Bins", data=False), Column("n_bins", "bins", markdown=False),
             Column("ang_res", "Ang. Res.", data=False), Column("ang_res_deg", "ang_res_deg", markdown=False),
             Column("obs_dim", "Obs. Dim."), Column("success_pct", "P_succ (%)", 1),
-            Column("collision_pct", "P_coll (%)", 1), Column("mean_lateral_m", "e_lat (m)", 2),
-            Column("p_fisher", "p (vs 64)", 2, fmt=format_p), Column("episodes", "Episodes"),
-            Column("successes", "successes", markdown=False)]
+            Column("collision_pct", "P_coll (%)", 1), Column("mean_lateral_m", "e_lat (m)", 2)]
+    cols += _test_columns("64", multi)
+    cols += [Column("episodes", "Episodes"), Column("successes", "successes", markdown=False)]
+    cols += _wilson_columns()
     if multi:
-        cols.append(Column("seeds", "Seeds"))
-    pairs = [(e, e.single_map()) for es in cells.values() for e in es]
+        cols += [Column("seeds", "Seeds"), _iqm_column()]
+    cols.append(Column("reference", "reference", markdown=False))
+    pairs = [(e, e.single_map()) for es in [*cells.values(), refs] for e in es]
     notes = ["Bins over the 180° forward field of view (None: no LiDAR stream, 35 observation dimensions). Final "
-             "checkpoints on one replayed list. p: two-sided Fisher's exact test of the success counts against "
-             "64 bins" + (" (episodes of all seeds pooled)." if multi else ".")]
+             "checkpoints on one replayed list."]
+    notes.append(_test_note("64 bins", multi, any(isinstance(r["mcnemar"], list) for r in rows)))
+    if refs:
+        notes.append(_REFERENCE_NOTE.format(names=", ".join(e.policy for e in refs)))
     notes += _list_note(pairs) + _others_differ(entries, ["system", "reward_schedule", "distance_schedule",
                                                           "total_steps", "map", "config"])
+    notes.append(_WILSON_NOTE)
     if multi:
         notes.append(_SEED_NOTE)
     return Table("lidar", "Ablation of the LiDAR observation", cols, rows, notes)
@@ -532,8 +770,8 @@ def build_report(sources: Sequence[str], out: str | Path, *, factorial: Sequence
             evals.append(x)
     fac = [_as_eval(s, "--factorial") for s in factorial]
     lid = [_as_eval(s, "--lidar") for s in lidar]
-    tables = [t for t in (per_stage_table(runs, config), cross_town_table(evals), factorial_table(fac),
-                          lidar_table(lid)) if t is not None]
+    tables = [t for t in (per_stage_table(runs, config), cross_town_table(evals), route_kind_table(evals),
+                          factorial_table(fac, evals), lidar_table(lid, evals)) if t is not None]
     curve_runs = runs + [e.run for e in (*fac, *lid) if e.run is not None and e.run.path != e.path]
     if not tables and not any((r.path / PROGRESS).is_file() for r in curve_runs):
         raise ConfigError("nothing to report: no stage evaluations, evaluation directories or progress.csv in "

@@ -4,13 +4,15 @@
 A cell is a str, int, float, None (undefined, shown as an em dash) or a
 :class:`coral.evaluation.metrics.MeanCI` (a mean over seeds with its 95 % CI, shown
 ``mean ± half``; CSV gives it a ``<key>_ci95`` and ``<key>_n`` column
-beside ``<key>``, JSON an object ``{"mean", "ci95", "n"}``).
+beside ``<key>``, JSON an object ``{"mean", "ci95", "n"}``), or a list/dict
+of such values (data columns only; CSV writes it as compact JSON).
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -157,6 +159,8 @@ def format_cell(v: Any, decimals: int | None = None) -> str:
 def _csv(v: Any) -> Any:
     if v is None:
         return ""
+    if isinstance(v, (list, dict)):
+        return json.dumps(v, separators=(",", ":"), allow_nan=False)
     if isinstance(v, float):
         return repr(v) if math.isfinite(v) else ""
     return v
