@@ -9,6 +9,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 import coral
@@ -379,3 +380,36 @@ def test_cli_eval_model(tmp_path: Path, reward: Any) -> None:
                  "--d-max", "30", "--out", str(out2), "--quiet"]) == 0
     assert json.loads((out2 / "run.json").read_text()) == info
     assert (out2 / "grid" / "results.jsonl").read_text() == (out / "grid" / "results.jsonl").read_text()
+
+
+def test_constant_policy(world: World, short_list: list[str]) -> None:
+    from coral.evaluation.protocol import ConstantPolicy
+
+    a = evaluate("constant", world, short_list[:3], n_envs=2)
+    # The built-in path (no observations) plays as the same action given as a policy function.
+    b = evaluate(lambda obs: ConstantPolicy(0.5)(obs), world, short_list[:3], n_envs=3)
+    assert a == b and a == evaluate(ConstantPolicy(), world, short_list[:3], n_envs=1)
+    assert ConstantPolicy(0.25).label == "constant 0.25"
+    assert ConstantPolicy(0.3)(np.zeros((2, 99), dtype=np.float32)).tolist() == [[0.0, pytest.approx(0.3), 0.0]] * 2
+    with pytest.raises(coral.ConfigError, match="throttle 1.5"):
+        ConstantPolicy(1.5)
+
+
+def test_cli_eval_constant_and_route_kinds(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from coral.evaluation.route_kinds import summarize_by_route_kind
+
+    out = tmp_path / "ev"
+    assert main(["eval", "--constant", "--maps", "grid", "--n", "4", "--d-min", "20", "--d-max", "40", "--envs", "4",
+                 "--out", str(out), "--quiet"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert (s["policy"], s["constant_throttle"]) == ("constant 0.5", 0.5)
+    m = s["maps"][0]
+    results = [json.loads(x) for x in (out / "grid" / "results.jsonl").read_text().splitlines()]
+    assert m["by_route_kind"] == summarize_by_route_kind(results, load_episode_list(out / "grid" / "episodes.jsonl"))
+    assert sum(v["episodes"] for v in m["by_route_kind"].values()) == 4
+    # Another throttle is another policy: refused in the same directory.
+    assert main(["eval", "--constant", "0.3", "--maps", "grid", "--n", "4", "--d-min", "20", "--d-max", "40",
+                 "--out", str(out), "--quiet"]) == 2
+    assert 'policy = "constant 0.5"' in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--constant", "--autopilot", "--out", str(tmp_path / "x")])

@@ -15,6 +15,7 @@ import coral
 from coral.cli import main
 from coral.evaluation.metrics import fisher_exact_p, mean_ci, summarize
 from coral.evaluation.report import build_report, read_stage_evals, read_run
+from coral.evaluation.tables import format_p
 
 
 def result(success: bool, steps: int = 100, **kw: Any) -> dict[str, Any]:
@@ -264,3 +265,101 @@ def test_stage_evals_written_by_training_feed_the_report(tmp_path: Path) -> None
     assert [(r["stage_k"], r["episodes"], r["success_pct"]) for r in rows] == [(0, 6, 100.0), (1, 6, 100.0)]
     with pytest.raises(coral.ConfigError, match="when 'late'"):
         stage_eval_path(run, 0, "late")
+
+
+# -- statistics, reference rows, route kinds ------------------------------------------------------
+
+
+def make_eval_results(d: Path, outcomes: list[bool], info: dict[str, Any] | None = None,
+                      policy: str = "model", kinds: dict[str, list[dict[str, Any]]] | None = None) -> Path:
+    """An evaluation directory with grid/results.jsonl (episode i succeeds
+    when outcomes[i]) on list L1, as `coral eval` writes it."""
+    rs = [dict(result(ok), index=i, episode_seed=1000 + i) for i, ok in enumerate(outcomes)]
+    (d / "grid").mkdir(parents=True)
+    (d / "grid" / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rs))
+    entry: dict[str, Any] = {"map": "grid", "spec": "grid", "world": "grid-0", "list_sha256": "L1",
+                             "results_file": "grid/results.jsonl", "metrics": summarize(rs)}
+    if kinds is not None:
+        entry["by_route_kind"] = {k: summarize(v) for k, v in kinds.items()}
+    (d / "summary.json").write_text(json.dumps({"policy": policy, "stage": 4, "maps": [entry]}))
+    if info is not None:
+        (d / "run.json").write_text(json.dumps(info))
+    return d
+
+
+def test_factorial_mcnemar_per_seed_and_reference_rows(tmp_path: Path) -> None:
+    from coral.evaluation.stats import iqm, mcnemar_exact_p, pooled_mcnemar_p, Paired, wilson_interval
+
+    n = 20
+    full = {0: [True] * 18 + [False] * 2, 1: [True] * 16 + [False] * 4, 2: [True] * 20}
+    # No curriculum: seed s loses the first 6 + s episodes Full won, wins Full's last failures.
+    none = {s: [ok and i >= 6 + s for i, ok in enumerate(o)] for s, o in full.items()}
+    none[1][19] = True  # one episode Full's seed 1 failed
+    srcs = [str(make_eval_results(tmp_path / f"full{s}", o, run_json(seed=s))) for s, o in full.items()]
+    srcs += [str(make_eval_results(tmp_path / f"none{s}", o, run_json(seed=s, reward=False, distance=False)))
+             for s, o in none.items()]
+    const = make_eval_results(tmp_path / "const", [i < 7 for i in range(n)], policy="constant 0.5")
+    out = tmp_path / "rep"
+    # The constant policy's evaluation as a source (it replays list L1): a reference row.
+    build_report([str(const)], out, factorial=srcs)
+    t = json.loads((out / "factorial.json").read_text())
+    rows = {r["configuration"]: r for r in t["rows"]}
+    assert list(rows) == ["Full (CORAL)", "No curriculum", "constant 0.5"]
+    nc = rows["No curriculum"]
+    # Discordant pairs per seed (only Full, only No curriculum): s0 (6, 0), s1 (7, 1), s2 (8, 0).
+    assert [(m["seed"], m["only_ref"], m["only_row"]) for m in nc["mcnemar"]] == [(0, 6, 0), (1, 7, 1), (2, 8, 0)]
+    assert [m["p"] for m in nc["mcnemar"]] == [mcnemar_exact_p(6, 0), mcnemar_exact_p(7, 1), mcnemar_exact_p(8, 0)]
+    assert nc["p_mcnemar_pooled"] == pytest.approx(pooled_mcnemar_p([Paired(0, 21, 1, 0)]))
+    # The paper's Fisher test pools the seeds' episodes.
+    s_full, s_none = 18 + 16 + 20, sum(map(sum, none.values()))
+    assert nc["p_fisher"] == fisher_exact_p(s_none, 3 * n, s_full, 3 * n)
+    assert rows["Full (CORAL)"]["p_mcnemar_pooled"] == "ref."
+    # IQM of the per-seed P_succ (90, 80, 100): (80 + 4*90 + 100) / 6; Wilson of the pooled count.
+    assert rows["Full (CORAL)"]["success_iqm"] == pytest.approx(iqm([90.0, 80.0, 100.0]))
+    w = wilson_interval(s_full, 3 * n).pct()
+    assert w is not None and rows["Full (CORAL)"]["success_wilson_low"] == pytest.approx(w[0])
+    # The reference row: constant 0.5 against each Full seed.
+    c = rows["constant 0.5"]
+    assert c["reference"] is True and c["reward"] is None and c["success_pct"] == 35.0
+    assert [m["seed"] for m in c["mcnemar"]] == [0, 1, 2]
+    md = (out / "factorial.md").read_text()
+    assert ("| Fisher p vs Full (pooled, as the paper) | McNemar p vs Full (per seed) | McNemar p (seeds pooled) "
+            "| Episodes | P_succ 95 % CI (Wilson) | Seeds | P_succ IQM |") in md
+    assert f"s0: {format_p(mcnemar_exact_p(6, 0))}, s1: {format_p(mcnemar_exact_p(7, 1))}" in md
+    assert "| constant 0.5 | — | — | 35.0 |" in md and "Reference rows" in md
+    assert "overstates confidence" in md
+    c_csv = read_csv(out / "factorial.csv")[1]
+    assert json.loads(c_csv["mcnemar"])[0] == {"seed": 0, "n": 20, "only_ref": 6, "only_row": 0,
+                                               "p": mcnemar_exact_p(6, 0)}
+
+
+def test_cross_town_reference_rows_and_route_kinds(tmp_path: Path) -> None:
+    kinds = {"straight": successes(9, 10), "one_turn": successes(3, 10), "more": successes(0, 5)}
+    model = make_eval_results(tmp_path / "m", [True] * 20, run_json(), kinds=kinds)
+    const = make_eval_results(tmp_path / "c", [i < 7 for i in range(20)], policy="constant 0.5",
+                              kinds={"straight": successes(7, 10), "one_turn": successes(0, 10),
+                                     "more": successes(0, 5)})
+    auto = make_eval(tmp_path / "a", {"grid": successes(20, 20)})
+    out = tmp_path / "rep"
+    build_report([str(const), str(auto), str(model)], out)
+    rows = json.loads((out / "cross_town.json").read_text())["rows"]
+    # Trained policies first, then the reference rows in the order given.
+    assert [(r["policy"], r["reference"]) for r in rows] == [("CORAL", False), ("constant 0.5", True),
+                                                             ("autopilot", True)]
+    assert rows[1]["success_wilson_low"] == pytest.approx(100 * wilson_interval_low(7, 20))
+    md = (out / "cross_town.md").read_text()
+    assert "P_succ 95 % CI (Wilson)" in md and "Reference rows (built-in policies, no training): constant 0.5, autopilot" in md
+    kt = json.loads((out / "cross_town_route_kinds.json").read_text())["rows"]
+    assert [(r["policy"], r["straight_success_pct"], r["one_turn_success_pct"], r["more_episodes"]) for r in kt] == [
+        ("CORAL", 90.0, 30.0, 5), ("constant 0.5", 70.0, 0.0, 5)]
+    kmd = (out / "cross_town_route_kinds.md").read_text()
+    assert "| Policy | Town | Straight P_succ (%) | Straight k/n | Straight 95 % CI |" in kmd
+    assert "| constant 0.5 | grid | 70.0 | 7/10 |" in kmd
+
+
+def wilson_interval_low(k: int, n: int) -> float:
+    from coral.evaluation.stats import wilson_interval
+
+    low = wilson_interval(k, n).low
+    assert low is not None
+    return low
