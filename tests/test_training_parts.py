@@ -3,6 +3,7 @@ paper's formulas and tables (coral-paper.tex)."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -337,3 +338,20 @@ def test_stage_evaluations_scale_with_a_short_budget() -> None:
     assert stage_eval_episodes(off, 8192) == 0
     with pytest.raises(ConfigError, match="stage_eval_episodes"):
         load_config(overrides={"train.stage_eval_episodes": -1})
+
+
+def test_vehicle_config_reaches_the_simulator() -> None:
+    from coral.systems import get_system
+
+    cfg = load_config()
+    assert cfg.vehicle.model == "dynamic", "the default car"
+    assert get_system("coral").model_env(cfg)["vehicle"] == {"model": "dynamic"}
+    slow = load_config(overrides={"vehicle.params.drive_lag_s": 0.2})
+    env = get_system("e2e_ppo").model_env(slow)
+    assert env["vehicle"] == {"model": "dynamic", "drive_lag_s": 0.2} and env["camera"] == {"enabled": True}
+    with pytest.raises(ConfigError, match="vehicle.model"):
+        load_config(overrides={"vehicle.model": "bicycle"})
+    # The simulator checks the other fields by name.
+    world = coral.World.town("grid", 0)
+    with pytest.raises(coral.ParseError, match="drive_lag"):
+        coral.BatchEnv(world, 1, json.dumps({"vehicle": {"model": "dynamic", "drive_lagg_s": 0.2}}))

@@ -221,6 +221,14 @@ VEHICLE_MODELS = ("dynamic", "kinematic")
 class Vehicle:
     #: "dynamic" (tyre friction, the default) or "kinematic" (the earlier car).
     model: str
+    #: Other fields of the simulator's VehicleParams to set (e.g.
+    #: ``drive_lag_s``); the simulator checks names and values. Empty: the
+    #: model's own parameters.
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def env(self) -> dict[str, Any]:
+        """The env config's ``vehicle`` table."""
+        return {"model": self.model, **self.params}
 
 
 @dataclass(frozen=True)

@@ -204,15 +204,21 @@ pub struct VehicleParams {
     /// 1.12: the CommonRoad BMW 320i tyre's p_dx1 / p_dy1 = 1.1739 / 1.0489.
     pub longitudinal_mu_ratio: f64,
     /// Time constant of the first-order lag from the throttle command to the
-    /// drive force, s (0 = none). 0.2 s: the engine/driveline lag of the
-    /// ACC design models in Rajamani (2012), ch. 5, where a few tenths of a
-    /// second is typical of a turbocharged petrol engine.
+    /// drive force, s (0 = none). Default 0.05 s, one control step: a
+    /// drive-by-wire actuator's response. A real engine and driveline are
+    /// slower (a few tenths of a second, the ACC design models in Rajamani
+    /// 2012, ch. 5), but with 0.2 s / 0.1 s the paper's PPO (independent
+    /// Gaussian noise of std 1 on throttle and brake) does not start moving:
+    /// the lags average both pedals' noise into a steady net brake, and a
+    /// seed-0 grid run finished 1 episode in its first 50k steps, where
+    /// 0.05 s (and 0) reach 10/10 Stage-0 goals by 30k (README, Vehicle).
+    /// Set it higher for a slower car.
     pub drive_lag_s: f64,
     /// Time constant of the first-order lag from the brake command to the
-    /// brake force, s (0 = none). 0.1 s: hydraulic pressure build-up, the
-    /// lag identified for a production car's brake/driveline actuation by
-    /// Ploeg et al., *Design and experimental evaluation of cooperative
-    /// adaptive cruise control*, ITSC 2011 (tau = 0.1 s).
+    /// brake force, s (0 = none). Default 0.05 s, see `drive_lag_s`; hydraulic
+    /// brakes identified on a production car have about 0.1 s (Ploeg et al.,
+    /// *Design and experimental evaluation of cooperative adaptive cruise
+    /// control*, ITSC 2011).
     pub brake_lag_s: f64,
     /// Below this longitudinal speed the dynamic model is purely kinematic,
     /// m/s. 3 m/s (AMZ Driverless blend, Kabzan et al. 2020). Must be >= 0.
@@ -275,8 +281,8 @@ impl VehicleParams {
             rear_cornering_stiffness_n_rad: 199_000.0,
             mu: 0.95,
             longitudinal_mu_ratio: 1.12,
-            drive_lag_s: 0.2,
-            brake_lag_s: 0.1,
+            drive_lag_s: 0.05,
+            brake_lag_s: 0.05,
             blend_speed_low_mps: 3.0,
             blend_speed_high_mps: 5.0,
         }

@@ -91,7 +91,7 @@ class System:
         """Every env key a model of this system is trained and played with:
         the shared vehicle model and :meth:`env_config`."""
         own = self.env_config(cfg)
-        return {**own, "vehicle": {"model": cfg.vehicle.model, **own.get("vehicle", {})}}
+        return {**own, "vehicle": {**cfg.vehicle.env(), **own.get("vehicle", {})}}
 
     def red_light_end(self, cfg: Config) -> bool:
         """Whether its training episodes end on a red light run (a system
