@@ -124,3 +124,71 @@ def test_run_json_records_provenance(run_dir: Path) -> None:
     assert set(p) >= {"commit", "dirty", "coral_version", "torch", "torch_threads", "sim_threads", "cpu_isa",
                       "world", "world_sha256"}
     assert p["world"] == "compact-0" and len(p["world_sha256"]) == 64 and p["torch_threads"] >= 1
+
+
+def final_params(run: Path) -> dict[str, object]:
+    from stable_baselines3 import PPO
+
+    return PPO.load(run / "final" / "model.zip", device="cpu").policy.state_dict()
+
+
+def assert_same_params(a: Path, b: Path) -> None:
+    import torch
+
+    pa, pb = final_params(a), final_params(b)
+    assert pa.keys() == pb.keys()
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), f"{k} differs"  # type: ignore[arg-type]
+
+
+EXACT = {**TINY, "train.checkpoint_every_steps": 2048}
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("exact") / "straight"
+    train(RunSpec(config=load_config(overrides=EXACT), map="compact", out=out, seed=3, total_steps=6144,
+                  progress=False))
+    return out
+
+
+def test_resume_from_a_checkpoint_ends_exactly_where_the_run_ends(uninterrupted: Path, tmp_path: Path) -> None:
+    out = tmp_path / "resumed"
+    shutil.copytree(uninterrupted, out)
+    shutil.rmtree(out / "final")
+    kept = sorted((out / "checkpoints").glob("step_*"), key=lambda d: int(d.name.split("_")[1]))
+    assert kept and (kept[0] / "resume.json").is_file(), "checkpoints carry the envs' state"
+    for d in kept[1:]:
+        shutil.rmtree(d)
+    train(RunSpec(config=load_config(overrides=EXACT), map="compact", out=out, seed=3, total_steps=6144,
+                  resume=True, progress=False))
+    assert_same_params(uninterrupted, out)
+
+
+def test_a_run_killed_at_a_random_moment_resumes_exactly(uninterrupted: Path, tmp_path: Path) -> None:
+    import os
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "killed"
+    sets = [a for k, v in EXACT.items() for a in ("--set", f"{k}={v}")]
+    cmd = [sys.executable, "-m", "coral.cli", "train", "--map", "compact", "--seed", "3", "--steps", "6144",
+           "--out", str(out), "--quiet", *sets]
+    env = {**os.environ, "OMP_NUM_THREADS": str(__import__("torch").get_num_threads())}
+    p = subprocess.Popen(cmd, env=env)
+    try:
+        deadline = time.monotonic() + 600
+        while not any((out / "checkpoints").glob("step_*/resume.json")) and p.poll() is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        time.sleep(random.Random().uniform(0.0, 1.5))  # anywhere in the next rollouts
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    if (out / "final" / "model.zip").is_file():
+        pytest.skip("the run finished before it could be killed")
+    assert main(["train", "--out", str(out), "--resume", "--quiet"]) == 0
+    assert_same_params(uninterrupted, out)

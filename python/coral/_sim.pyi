@@ -128,6 +128,14 @@ class BatchEnv:
     def terminal_camera(self) -> npt.NDArray[np.uint8]:
         """Last camera frames of the episodes that ended on the last step."""
     def active(self) -> list[bool]: ...
+    def started(self) -> list[int]:
+        """Per env, how many episodes it has started (its stream position)."""
+    def restore(self, i: int, started: int, episode: str, actions: npt.NDArray[np.float32],
+                stages: list[tuple[int, str]] = ...) -> None:
+        """Puts env i back to step len(actions) of `episode`, the
+        `started`-th episode of its stream, by replaying `actions` ((k, 3)
+        float32, as stepped); `stages`: (replayed step, stage JSON) pairs in
+        force from that step on (empty: the current stage throughout)."""
     def list_index(self) -> list[int | None]:
         """Per env, the list position of the episode it plays (None when
         sampling or idle)."""

@@ -383,6 +383,47 @@ impl PyBatchEnv {
         (0..self.inner.n_envs()).map(|i| self.inner.active(i)).collect()
     }
 
+    /// Per env, how many episodes it has started (its stream position).
+    fn started(&self) -> Vec<u64> {
+        (0..self.inner.n_envs()).map(|i| self.inner.started(i)).collect()
+    }
+
+    /// Puts env i back to step len(actions) of `episode` (JSON), the
+    /// `started`-th episode of its stream, by replaying `actions`
+    /// ((k, 3) float32, as stepped): a checkpoint's exact resume.
+    /// `stages`: (replayed step, stage JSON) pairs, the curriculum stages in
+    /// force from that step on (empty: the current stage throughout).
+    #[pyo3(signature = (i, started, episode, actions, stages = Vec::new()))]
+    fn restore(
+        &mut self,
+        py: Python<'_>,
+        i: usize,
+        started: u64,
+        episode: &str,
+        actions: &Bound<'_, PyAny>,
+        stages: Vec<(usize, String)>,
+    ) -> PyResult<()> {
+        let arr: PyReadonlyArray2<f32> = actions
+            .extract()
+            .map_err(|_| errors::InputError::new_err("restore: actions must be a float32 array of shape (k, 3)"))?;
+        if arr.shape()[1] != 3 {
+            return Err(errors::InputError::new_err(format!("restore: actions must have shape (k, 3), got {:?}", arr.shape())));
+        }
+        let acts = arr.as_slice().map_err(|_| errors::InputError::new_err("restore: actions must be C-contiguous"))?.to_vec();
+        let spec = EpisodeSpec::from_json(episode).py_err()?;
+        let stages = stages
+            .iter()
+            .map(|(k, j)| {
+                serde_json::from_str::<StageParams>(j)
+                    .map(|st| (*k, st))
+                    .map_err(|e| errors::to_py(coral_sim::SimError::Json { context: "stage parameters".into(), source: e }))
+            })
+            .collect::<PyResult<Vec<_>>>()?;
+        let inner = &mut self.inner;
+        py.detach(|| inner.restore(i, started, spec, &acts, &stages)).py_err()?;
+        self.publish(py)
+    }
+
     /// Per env, the list position of the episode it is playing (None when
     /// sampling or idle).
     fn list_index(&self) -> Vec<Option<usize>> {

@@ -325,6 +325,82 @@ impl BatchEnv {
         self.slots[i].active
     }
 
+    /// Episodes env i has started so far: its position in its stream.
+    pub fn started(&self, i: usize) -> u64 {
+        self.slots[i].started
+    }
+
+    /// Puts env i back where it was: the `started`-th episode of its stream
+    /// is `episode`, and `actions` (steer, throttle, brake per step, as
+    /// stepped) were applied since it began. The simulator is deterministic,
+    /// so replaying them from the episode's start rebuilds the exact state
+    /// (vehicle, route progress, counters, lights) without serializing it:
+    /// this is how a training checkpoint resumes exactly. `stages` are the
+    /// curriculum stages in force during the episode: `(k, stage)` applies
+    /// from replayed step k on (the first at step 0; empty: the env's
+    /// current stage throughout), since the termination tolerances and the
+    /// off-route criterion it counted under decide the state. The env ends
+    /// on the last stage given. Fails if the episode ends during the replay
+    /// (the actions do not belong to it).
+    pub fn restore(
+        &mut self,
+        i: usize,
+        started: u64,
+        episode: EpisodeSpec,
+        actions: &[f32],
+        stages: &[(usize, StageParams)],
+    ) -> Result<()> {
+        let n = self.slots.len();
+        if i >= n {
+            return Err(SimError::input(format!("env index {i} out of range ({n} envs)")));
+        }
+        if actions.len() % 3 != 0 {
+            return Err(SimError::input(format!("restore: {} action values is not a whole number of steps", actions.len())));
+        }
+        if started == 0 {
+            return Err(SimError::input("restore: started must be >= 1 (the episode being played is one)"));
+        }
+        let dim = self.obs_dim;
+        let fl = self.frame_len;
+        let slot = &mut self.slots[i];
+        let obs = &mut self.obs[i * dim..(i + 1) * dim];
+        let q = &mut self.quantities[i * N_QUANTITIES..(i + 1) * N_QUANTITIES];
+        let mut next_stage = 0;
+        let mut apply_stages = |env: &mut Env, k: usize| -> Result<()> {
+            while next_stage < stages.len() && stages[next_stage].0 <= k {
+                env.set_stage(stages[next_stage].1)?;
+                next_stage += 1;
+            }
+            Ok(())
+        };
+        apply_stages(&mut slot.env, 0)?;
+        slot.env.reset(episode, obs)?;
+        for (k, a) in actions.chunks_exact(3).enumerate() {
+            apply_stages(&mut slot.env, k)?;
+            let act = Action { steer: a[0], throttle: a[1], brake: a[2] }.clamped()?;
+            if let Some(why) = slot.env.step(act, obs, q)? {
+                return Err(SimError::episode(format!(
+                    "restore: env {i}'s episode ended ({why:?}) at replayed step {} of {}",
+                    k + 1,
+                    actions.len() / 3
+                )));
+            }
+        }
+        apply_stages(&mut slot.env, usize::MAX)?;
+        slot.started = started;
+        slot.active = true;
+        slot.fresh = actions.is_empty();
+        slot.list_index = None;
+        slot.summary = None;
+        self.done[i] = RUNNING;
+        self.reason[i] = 0;
+        if actions.is_empty() {
+            q.fill(0.0);
+        }
+        let frame = if fl > 0 { &mut self.camera[i * fl..(i + 1) * fl] } else { &mut [][..] };
+        slot.render(frame)
+    }
+
     /// Vehicle pose (x, y in m, yaw in rad) env i ended its last episode
     /// with (valid where done, like `terminal_obs`).
     pub fn terminal_pose(&self, i: usize) -> [f64; 3] {
@@ -729,6 +805,52 @@ mod tests {
         }
         assert_ne!(derive_seed(0, "train", 1), derive_seed(1, "train", 0));
         assert_ne!(derive_seed(0, "train", 0), derive_seed(0, "stage_eval", 0));
+    }
+
+    #[test]
+    fn restore_replays_an_episode_to_the_exact_state() {
+        // Run a batch for a while, record env 1's episode and actions, rebuild
+        // it in a fresh batch, and step both on: bit-identical from there.
+        let mut a = BatchEnv::new(grid_world(), cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
+        a.reset(None).unwrap();
+        let mut acts = vec![0.0f32; 9];
+        let mut recorded: Vec<f32> = Vec::new();
+        let mut started = a.started(1);
+        let mut episode = a.env(1).episode().unwrap().clone();
+        for _ in 0..300 {
+            a.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+            a.step(&acts).unwrap();
+            if a.done()[1] != RUNNING {
+                recorded.clear();
+                started = a.started(1);
+                episode = a.env(1).episode().unwrap().clone();
+            } else {
+                recorded.extend_from_slice(&acts[3..6]);
+            }
+        }
+        let mut b = BatchEnv::new(grid_world(), cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
+        b.reset(None).unwrap();
+        b.restore(1, started, episode.clone(), &recorded, &[]).unwrap();
+        let dim = a.obs_dim();
+        assert_eq!(&a.obs()[dim..2 * dim], &b.obs()[dim..2 * dim]);
+        for _ in 0..400 {
+            a.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+            let mut mine = [0.0f32; 9];
+            mine[3..6].copy_from_slice(&acts[3..6]);
+            let mut theirs = mine;
+            theirs[3..6].copy_from_slice(&acts[3..6]);
+            a.step(&mine).unwrap();
+            b.step(&theirs).unwrap();
+            assert_eq!(&a.obs()[dim..2 * dim], &b.obs()[dim..2 * dim]);
+            assert_eq!(a.done()[1], b.done()[1]);
+            assert_eq!(a.started(1), b.started(1), "the next episodes of the stream follow");
+        }
+        // Actions that end the episode are not this episode's.
+        let mut c = BatchEnv::new(grid_world(), cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
+        c.reset(None).unwrap();
+        let long = vec![0.0f32; 3 * 6000];
+        let err = c.restore(1, started, episode, &long, &[]).unwrap_err().to_string();
+        assert!(err.contains("ended"), "{err}");
     }
 
     #[test]

@@ -10,11 +10,11 @@ import numpy as np
 import numpy.typing as npt
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn, VecEnvWrapper
 
-from coral._sim import BatchEnv, ConfigError, InputError, World
+from coral._sim import BatchEnv, ConfigError, InputError, World, default_config
 from coral.sim.quantities import TRUNCATED
 from coral.sim.layout import action_space
 from coral.rewards.base import RewardArg, release_reward
-from coral.envs.gym_env import build, list_used_up
+from coral.envs.gym_env import _config_json, build, list_used_up
 from coral.envs.observed import F32, Observer
 
 
@@ -50,6 +50,9 @@ class CoralVecEnv(VecEnv):
         ["idle"] = True``) until the whole list is played; then ``step()``
         and ``reset()`` raise :class:`coral.EpisodeError`.
     :param loop: replay each env's block over and over instead.
+    :param record: keep every env's actions since its episode began, so
+        that :meth:`snapshot` can capture the batch and :meth:`restore` put
+        it back exactly (training checkpoints).
     :param render_mode: None or ``"rgb_array"``: ``render()`` tiles the
         envs' top-down views, ``get_images()`` returns them (what
         ``VecVideoRecorder`` records).
@@ -75,6 +78,7 @@ class CoralVecEnv(VecEnv):
         loop: bool = False,
         render_mode: str | None = None,
         render_size_px: int = 320,
+        record: bool = False,
     ) -> None:
         if render_mode == "human":
             raise ValueError("CoralVecEnv renders render_mode='rgb_array' only; show its frames yourself")
@@ -84,6 +88,16 @@ class CoralVecEnv(VecEnv):
         self.render_mode = render_mode
         # A list played once can leave envs idle; their rewards are zeroed.
         self._n_listed = len(episodes) if episodes is not None and not loop else 0
+        # With `record`: the action batches since the oldest live episode
+        # began (global step of rec[0]: rec_base) and where each env's began.
+        self._record = record
+        self._rec: list[npt.NDArray[np.float32]] = []
+        self._rec_base = 0
+        self._t = 0
+        self._ep_start = np.zeros(n_envs, dtype=np.int64)
+        # (global step, stage JSON): the stage in force from that step on.
+        stage0 = json.loads(_config_json(config)).get("stage", json.loads(default_config())["stage"])
+        self._stage_log: list[tuple[int, str]] = [(0, json.dumps(stage0))]
         self._base_seed = seed
         self._actions = np.zeros((n_envs, 3), dtype=np.float32)
         self._env_indices = range(n_envs)
@@ -116,6 +130,8 @@ class CoralVecEnv(VecEnv):
         self.reward_fn.reset(self.num_envs)
         self._reset_seeds()
         self._reset_options()
+        self._rec, self._rec_base = [], self._t
+        self._ep_start[:] = self._t
         if self._view is not None:
             for i in range(self.num_envs):
                 self._view.start(self.sim, i)
@@ -142,6 +158,15 @@ class CoralVecEnv(VecEnv):
                 raise list_used_up(self._n_listed)
         ended = sim.step(self._actions)
         done = self._done
+        if self._record:
+            self._rec.append(self._actions.copy())
+            self._t += 1
+            if ended:
+                self._ep_start[np.flatnonzero(done)] = self._t
+            if len(self._rec) > 512 and self._t % 512 == 0:
+                oldest = int(self._ep_start.min())
+                del self._rec[: oldest - self._rec_base]
+                self._rec_base = oldest
         rewards = np.asarray(self.reward_fn(self._quantities, done, self._reasons), dtype=np.float32)
         obs = self._obs.copy()
         infos: list[dict[str, Any]] = [{} for _ in self._env_indices]
@@ -166,6 +191,51 @@ class CoralVecEnv(VecEnv):
 
     def close(self) -> None:
         release_reward(self.reward_fn, self)
+
+    # -- exact checkpoints ------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """Every env's stream position, current episode (JSON) and the
+        actions applied since it began: what :meth:`restore` needs to put
+        the batch back exactly. Needs ``record=True``."""
+        if not self._record:
+            raise ConfigError("snapshot() needs CoralVecEnv(record=True)")
+        episodes = [self.sim.episode(i) for i in self._env_indices]
+        actions = []
+        for i in self._env_indices:
+            rows = self._rec[int(self._ep_start[i]) - self._rec_base:]
+            actions.append(np.stack([r[i] for r in rows]) if rows else np.zeros((0, 3), dtype=np.float32))
+        stages = []
+        for i in self._env_indices:
+            s0 = int(self._ep_start[i])
+            first = max(k for k, (t, _) in enumerate(self._stage_log) if t <= s0)
+            stages.append([(0, self._stage_log[first][1])]
+                          + [(t - s0, doc) for t, doc in self._stage_log[first + 1:]])
+        return {"started": list(self.sim.started()), "episodes": episodes, "actions": actions, "stages": stages}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Puts every env back to a :meth:`snapshot` (of a batch built with
+        the same world, config and seed): the simulator replays each env's
+        actions from its episode's start."""
+        started, episodes, actions = snap["started"], snap["episodes"], snap["actions"]
+        if not (len(started) == len(episodes) == len(actions) == self.num_envs):
+            raise ConfigError(f"snapshot of {len(started)} envs, this VecEnv has {self.num_envs}")
+        for i in self._env_indices:
+            if episodes[i] is None:
+                raise ConfigError(f"snapshot: env {i} has no episode (an exhausted list cannot be restored)")
+            self.sim.restore(i, int(started[i]), episodes[i], np.ascontiguousarray(actions[i], dtype=np.float32),
+                             [(int(k), str(doc)) for k, doc in snap["stages"][i]])
+        longest = max(len(a) for a in actions)
+        self._rec = [np.zeros((self.num_envs, 3), dtype=np.float32) for _ in range(longest)]
+        for i, a in enumerate(actions):
+            for k, row in enumerate(a):
+                self._rec[longest - len(a) + k][i] = row
+            self._ep_start[i] = longest - len(a)
+        self._rec_base, self._t = 0, longest
+        # The stage history within the window, in the restored time frame
+        # (every env shares it), for the next snapshot.
+        log = sorted({(longest - len(a) + int(k), str(doc)) for a, st in zip(actions, snap["stages"]) for k, doc in st})
+        self._stage_log = [(0, log[0][1])] + log[1:]
 
     def get_images(self) -> Sequence[npt.NDArray[np.uint8] | None]:
         """Every env's top-down view (``render_mode="rgb_array"``), each
@@ -209,7 +279,10 @@ class CoralVecEnv(VecEnv):
     def set_stage(self, stage: Mapping[str, Any] | str) -> None:
         """Sets the curriculum stage parameters (route distances, termination
         tolerances, off-route criterion) of every env."""
-        self.sim.set_stage(stage if isinstance(stage, str) else json.dumps(dict(stage)))
+        doc = stage if isinstance(stage, str) else json.dumps(dict(stage))
+        self.sim.set_stage(doc)
+        if self._record:
+            self._stage_log.append((self._t, doc))
 
     def quantities(self) -> npt.NDArray[np.float32]:
         """The last step's raw quantities, ``(n_envs, N_QUANTITIES)``."""

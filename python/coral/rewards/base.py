@@ -94,3 +94,30 @@ def release_reward(reward: RewardFn, owner: object) -> None:
             del _REWARD_OWNERS[reward]
     except TypeError:
         pass
+
+
+def reward_state(reward: object) -> dict[str, np.ndarray]:
+    """The per-env state of a reward object, for an exact checkpoint: its
+    numpy-array attributes (idle counters, previous actions, ...) and the
+    arrays of its dict attributes (per-episode sums), keyed
+    ``"attr"`` / ``"attr/key"``."""
+    out: dict[str, np.ndarray] = {}
+    for name, value in vars(reward).items():
+        if isinstance(value, np.ndarray):
+            out[name] = value.copy()
+        elif isinstance(value, dict) and value and all(isinstance(v, np.ndarray) for v in value.values()):
+            out.update({f"{name}/{k}": v.copy() for k, v in value.items()})
+    return out
+
+
+def load_reward_state(reward: object, state: dict[str, np.ndarray]) -> None:
+    """Puts back what :func:`reward_state` took (the reward already built
+    for the same number of envs)."""
+    for key, value in state.items():
+        name, _, sub = key.partition("/")
+        if not hasattr(reward, name):
+            raise ValueError(f"reward state has {key!r}, which {type(reward).__name__} does not hold")
+        if sub:
+            getattr(reward, name)[sub] = value.copy()
+        else:
+            setattr(reward, name, value.copy())

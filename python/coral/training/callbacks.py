@@ -25,6 +25,7 @@ from coral.rewards.stage_aware import EXTRA
 from coral.systems import Observer, System
 from coral.systems.models import MODEL_FILE, NORMALIZE_FILE, LoadedPolicy
 from coral.training.curriculum import Curriculum
+from coral.training.resume import save_resume_state
 
 if TYPE_CHECKING:
     from coral.training.train import RunSpec
@@ -69,6 +70,8 @@ class CoralCallback(BaseCallback):
         self.last_print = 0.0
         self.start_step = 0
         self.next_checkpoint = 0
+        #: Why a checkpoint is due at the next rollout boundary (None: none).
+        self.pending_checkpoint: str | None = None
         # (trigger step, stage, "mid" | "end") of every stage evaluation.
         self.evals = sorted(
             [(cur.midpoint(k), k, "mid") for k in range(len(cur.starts))]
@@ -85,7 +88,7 @@ class CoralCallback(BaseCallback):
             self.vec.set_stage(self.cur.sim_params(step))
             self.sim_stage = sk
         if k != self.stage and self.stage >= 0:
-            self.save_checkpoint(step, reason=f"start of stage {k}")
+            self.pending_checkpoint = f"start of stage {k}"
         self.stage = k
 
     def stage_eval(self, k: int, when: str, step: int) -> None:
@@ -106,11 +109,16 @@ class CoralCallback(BaseCallback):
         self.say(f"stage {k} {when} evaluation at step {step:,}: {ok}/{len(rows)} goals")
 
     def save_checkpoint(self, step: int, reason: str, final: bool = False) -> Path:
+        """A checkpoint directory. Saved at a rollout boundary (the last
+        update done, the next rollout not begun), it also holds what an
+        exact resume needs (:mod:`coral.training.resume`)."""
         dest = self.run.out / ("final" if final else f"checkpoints/step_{step}")
         with atomic.directory(dest) as tmp:
             self.model.save(tmp / MODEL_FILE)
             if self.norm is not None:
                 self.norm.save(str(tmp / NORMALIZE_FILE))
+            if not final:
+                save_resume_state(tmp, self.model, self.vec, self.reward, self.norm)
             state = {"global_step": step, "stage": self.cur.stage_at(min(step, self.cur.total_steps - 1)),
                      "reason": reason, "seed": self.run.seed, "n_envs": self.vec.num_envs}
             (tmp / STATE_FILE).write_text(json.dumps(state, indent=2))
@@ -165,10 +173,19 @@ class CoralCallback(BaseCallback):
         if self.cur.stage_at(step) != self.stage or self.stage == 2:
             self.apply_stage(step)
         if step >= self.next_checkpoint:
-            self.save_checkpoint(step, reason="interval")
+            self.pending_checkpoint = self.pending_checkpoint or "interval"
             self.next_checkpoint += self.cfg.train.checkpoint_every_steps
         self.print_progress(step)
         return True
+
+    def _on_rollout_start(self) -> None:
+        # Checkpoints are written here, between an update and the next
+        # rollout, where the rollout buffer is empty: the state to save is
+        # the model, the RNGs, the normalizer and the envs, all of which an
+        # exact resume restores.
+        if self.pending_checkpoint is not None:
+            self.save_checkpoint(self.num_timesteps, reason=self.pending_checkpoint)
+            self.pending_checkpoint = None
 
     def _on_rollout_end(self) -> None:
         step = self.num_timesteps

@@ -39,6 +39,7 @@ from coral.envs.vec_env import CoralVecEnv
 from coral.systems import VAE_FILE, System, get_system
 from coral.systems.models import MODEL_FILE, NORMALIZE_FILE
 from coral.training.callbacks import STATE_FILE, CoralCallback, truncate_progress
+from coral.training.resume import has_resume_state, load_resume_state
 
 
 @dataclass
@@ -208,10 +209,13 @@ def train(run: RunSpec) -> Path:
             return out / "final"
     reward = system.reward(cfg, 0)
     system.set_reward_stage(reward, cur, start_step)
-    # A resumed run draws fresh episodes: its streams start from seed + step.
+    # A checkpoint with the envs' state resumes exactly (its streams go on
+    # where they were); an older one draws fresh episodes from seed + step.
+    exact = ckpt is not None and has_resume_state(ckpt)
     vec = CoralVecEnv(n_envs, reward_fn=reward, world=world,
                       config=env_config(cfg, cur.sim_params(start_step), system),
-                      seed=run.seed + start_step, threads=cfg.train.sim_threads)
+                      seed=run.seed if ckpt is None or exact else run.seed + start_step,
+                      threads=cfg.train.sim_threads, record=True)
     vae = None
     if system.needs_vae:
         from coral.vae import load_vae
@@ -236,6 +240,8 @@ def train(run: RunSpec) -> Path:
     tb = str(out / "tb")
     if ckpt is not None:
         model = PPO.load(ckpt / MODEL_FILE, env=env, device="cpu", tensorboard_log=tb)
+        if exact:
+            load_resume_state(ckpt, model, vec, reward, norm)
         truncate_progress(out / "progress.csv", start_step)
         print(f"[coral] resuming {out} at step {start_step:,} (stage {cur.stage_at(start_step)})", file=sys.stderr)
     else:
