@@ -26,6 +26,7 @@ LAYERS = [
     ("evaluation",),
     ("training",),
     ("viz",),
+    ("studies",),
     ("cli",),
 ]
 RANK = {name: k for k, names in enumerate(LAYERS) for name in names}

@@ -413,6 +413,88 @@ def _add_export_parser(sub: Any) -> None:
     x.set_defaults(func=_export)
 
 
+# -- coral study ----------------------------------------------------------------------
+
+
+def _add_study_parser(sub: Any) -> None:
+    """``coral study run|status|report|collect``: a whole study from one study file (coral.studies)."""
+    import os
+
+    def run(args: argparse.Namespace) -> int:
+        import signal
+
+        from coral.studies.driver import run_study
+        from coral.studies.spec import load_study
+
+        study = load_study(args.study)
+        backend: Any
+        if args.ray is not None:
+            from coral.studies.ray_backend import RayBackend
+
+            backend = RayBackend(None if args.ray == "local" else args.ray)
+        else:
+            from coral.studies.local import LocalPool
+
+            backend = LocalPool(args.jobs or os.cpu_count() or 1)
+        # A terminated driver stops its jobs as Ctrl-C does.
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
+        try:
+            counts = run_study(study, Path(args.out), backend,
+                               log=None if args.quiet else lambda m: print(f"[study] {m}", file=sys.stderr, flush=True))
+        finally:
+            backend.close()
+        print(", ".join(f"{n} {s}" for s, n in counts.items() if n))
+        return 0 if counts["failed"] == counts["blocked"] == 0 else 1
+
+    def status(args: argparse.Namespace) -> int:
+        from coral.studies.collect import status_text
+
+        print(status_text(Path(args.dir)))
+        return 0
+
+    def report(args: argparse.Namespace) -> int:
+        from coral.studies.collect import study_report
+
+        for p in study_report(Path(args.dir), Path(args.out)):
+            print(p)
+        return 0
+
+    def collect(args: argparse.Namespace) -> int:
+        from coral.studies.collect import collect as copy_small
+        from coral.studies.jobs import load_jobs
+
+        into = Path(args.into) if args.into else Path("results") / str(load_jobs(Path(args.dir))[0]["name"])
+        files = copy_small(Path(args.dir), into)
+        print(f"copied {len(files)} files into {into}")
+        return 0
+
+    s = sub.add_parser("study", help="run a whole study (arms x seeds, evaluations) from a study file, resumably",
+                       description="A study file (configs/studies/*.toml) names arms, the training map, seeds and "
+                                   "evaluations; `run` expands it into coral train / eval / vae jobs in DIR and runs "
+                                   "those not done yet (see README, Studies).")
+    ssub = s.add_subparsers(dest="study_command", required=True)
+    r = ssub.add_parser("run", help="run the study's jobs that are not done (a rerun resumes)")
+    r.add_argument("study", metavar="STUDY.toml", help="study file, e.g. configs/studies/paper.toml")
+    r.add_argument("--out", required=True, metavar="DIR", help="study directory (runs/, evals/, vae/, jobs/)")
+    r.add_argument("--jobs", type=_positive_int, default=None, help="jobs at once (default: the number of cores)")
+    r.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the jobs as Ray tasks on the cluster at ADDRESS ('auto': the running one, 'local': a "
+                        "new one on this machine); DIR must be a shared path; needs the 'ray' extra")
+    r.add_argument("--quiet", action="store_true", help="no progress lines")
+    r.set_defaults(func=run)
+    st = ssub.add_parser("status", help="every job's status, attempts and wall time")
+    st.add_argument("dir", metavar="DIR", help="study directory")
+    st.set_defaults(func=status)
+    rp = ssub.add_parser("report", help="the paper's tables over the study's runs and evaluations (coral report)")
+    rp.add_argument("dir", metavar="DIR", help="study directory, or a copy made by `coral study collect`")
+    rp.add_argument("--out", required=True, help="report directory")
+    rp.set_defaults(func=report)
+    c = ssub.add_parser("collect", help="copy the small files the report needs (no models, frames, logs)")
+    c.add_argument("dir", metavar="DIR", help="study directory")
+    c.add_argument("--into", default=None, help="destination (default: results/<study name>)")
+    c.set_defaults(func=collect)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="coral", description="CORAL on the coral driving simulator")
     sub = p.add_subparsers(dest="command", required=True)
@@ -521,6 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_vae_parser(sub)
     _add_export_parser(sub)
+    _add_study_parser(sub)
     return p
 
 

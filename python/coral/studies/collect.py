@@ -1,0 +1,154 @@
+"""What a study directory holds: the status table of its jobs, the report
+over its runs and evaluations, and a copy of the small files the report
+needs (``coral study status|report|collect``)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from coral.common import atomic
+from coral.evaluation.report import build_report
+from coral.evaluation.runs import RUN_FILE, SUMMARY_FILE
+from coral.studies.jobs import JOB_FILE, JOBS_DIR, STATUSES, STUDY_FILE, Job, is_complete, load_jobs, read_record
+
+# -- status ----------------------------------------------------------------------------------
+
+
+def job_rows(study_dir: Path) -> list[dict[str, Any]]:
+    """One row per job: name, status, attempts, wall seconds (job.json; a job
+    never started is pending, one whose outputs are complete done)."""
+    _, jobs = load_jobs(study_dir)
+    rows = []
+    for j in jobs:
+        rec = read_record(study_dir, j) or {}
+        st = rec.get("status", "pending")
+        if st != "done" and is_complete(study_dir, j):
+            st = "done"
+        rows.append({"name": j.name, "status": st, "attempts": int(rec.get("attempts", 0)),
+                     "wall_s": rec.get("wall_s")})
+    return rows
+
+
+def status_text(study_dir: Path) -> str:
+    """The table ``coral study status`` prints, and a count per status."""
+    rows = job_rows(study_dir)
+    w = max([len("job")] + [len(r["name"]) for r in rows])
+    lines = [f"{'job':<{w}}  {'status':<8}  {'attempts':>8}  {'wall':>9}"]
+    for r in rows:
+        wall = "-" if r["wall_s"] is None else f"{r['wall_s']:.0f} s"
+        lines.append(f"{r['name']:<{w}}  {r['status']:<8}  {r['attempts']:>8}  {wall:>9}")
+    counts = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
+    lines.append("")
+    lines.append(f"{len(rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+    return "\n".join(lines)
+
+
+# -- report ------------------------------------------------------------------------------------
+
+
+def _present(study_dir: Path, jobs: list[Job], missing: list[str]) -> list[Job]:
+    out = []
+    for j in jobs:
+        f = RUN_FILE if j.kind == "train" else SUMMARY_FILE
+        if (study_dir / j.out / f).is_file():
+            out.append(j)
+        else:
+            missing.append(j.name)
+    return out
+
+
+def _merge_references(study_dir: Path, jobs: list[Job], out: Path) -> list[str]:
+    """One evaluation directory per reference policy and list, holding its
+    per-map evaluations, so the cross-town table shows one row group per
+    policy (coral.evaluation.report groups run-less evaluations by
+    directory)."""
+    groups: dict[tuple[str, str], list[Job]] = {}
+    for j in jobs:
+        groups.setdefault((str(j.policy), str(j.list)), []).append(j)
+    dirs = []
+    for (policy, lst), js in groups.items():
+        sums = [json.loads((study_dir / j.out / SUMMARY_FILE).read_text(encoding="utf-8")) for j in js]
+        d = out / "references" / f"{policy}-{lst}"
+        atomic.write_json(d / SUMMARY_FILE, {**sums[0], "maps": [m for s in sums for m in s["maps"]],
+                                             "sources": [j.out for j in js]})
+        dirs.append(str(d))
+    return dirs
+
+
+def report_inputs(study_dir: Path, out: Path) -> dict[str, Any]:
+    """build_report's arguments for a study directory: the per-stage arms'
+    runs; the cross-town arms' evaluations on the transfer list (every map)
+    with the reference policies'; the factorial and LiDAR arms' evaluations
+    on the training map with the ablation list."""
+    doc, jobs = load_jobs(study_dir)
+    st = doc["study"]
+    rep = st["report"]
+    train_map = next(j.map for j in jobs if j.kind == "train")
+    cross_list = st["transfer"]["list"] if st["transfer"] else rep["ablation_list"]
+    missing: list[str] = []
+    trains = _present(study_dir, [j for j in jobs if j.kind == "train" and j.arm in rep["per_stage"]], missing)
+    evals = [j for j in jobs if j.kind == "eval"]
+    cross = _present(study_dir, [j for j in evals if j.arm in rep["cross_town"] and j.list == cross_list], missing)
+    refs = _present(study_dir, [j for j in evals if j.arm is None and j.list == cross_list], missing)
+
+    def ablation(arms: list[str]) -> list[str]:
+        es = [j for j in evals if j.arm in arms and j.map == train_map and j.list == rep["ablation_list"]]
+        return [str(study_dir / j.out) for j in _present(study_dir, es, missing)]
+
+    factorial, lidar = ablation(rep["factorial"]), ablation(rep["lidar"])
+    sources = [str(study_dir / j.out) for j in trains + cross] + _merge_references(study_dir, refs, out)
+    arms = {a["name"]: a for a in st["arms"]}
+    first = rep["per_stage"][0] if rep["per_stage"] else st["arms"][0]["name"]
+    return {"sources": sources, "factorial": factorial, "lidar": lidar, "config": arms[first]["config"],
+            "missing": sorted(set(missing))}
+
+
+def study_report(study_dir: Path, out: Path) -> list[Path]:
+    """``coral study report``: build_report over the study's finished jobs."""
+    inputs = report_inputs(study_dir, out)
+    if inputs["missing"]:
+        print(f"coral study report: {len(inputs['missing'])} job(s) not finished, left out: "
+              + ", ".join(inputs["missing"]), file=sys.stderr)
+    return build_report(inputs["sources"], out, factorial=inputs["factorial"], lidar=inputs["lidar"],
+                        config=inputs["config"])
+
+
+# -- collect ------------------------------------------------------------------------------------
+
+#: The files a report needs, copied by ``coral study collect`` wherever they are.
+SMALL_FILES = frozenset({RUN_FILE, "config.json", "config.toml", "progress.csv", "eval.json", SUMMARY_FILE,
+                         "episodes.jsonl", "results.jsonl", JOB_FILE, STUDY_FILE, "study.toml"})
+#: Directories never entered: models, checkpoints, TensorBoard logs.
+SKIP_DIRS = frozenset({"final", "checkpoints", "tb"})
+
+
+def collect(study_dir: Path, into: Path) -> list[Path]:
+    """Copies the small files (:data:`SMALL_FILES`, ``stage_evals/*.jsonl``)
+    of ``study_dir`` into ``into``, keeping the layout; never a model,
+    normalization statistics, VAE, frames or TensorBoard log."""
+    if not (study_dir / STUDY_FILE).is_file():
+        raise FileNotFoundError(f"{study_dir / STUDY_FILE}: not a study directory")
+    if into.resolve() == study_dir.resolve() or study_dir.resolve() in into.resolve().parents:
+        raise FileExistsError(f"--into {into}: must lie outside the study directory {study_dir}")
+    copied = []
+
+    def walk(d: Path) -> None:
+        for p in sorted(d.iterdir()):
+            if p.is_dir():
+                if p.name not in SKIP_DIRS:
+                    walk(p)
+            elif p.is_file() and (p.name in SMALL_FILES or (p.parent.name == "stage_evals" and p.suffix == ".jsonl")):
+                dest = into / p.relative_to(study_dir)
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(p, dest)
+                copied.append(dest)
+
+    walk(study_dir)
+    return copied
+
+
+__all__ = ["JOBS_DIR", "collect", "job_rows", "report_inputs", "status_text", "study_report"]
