@@ -14,6 +14,7 @@ imports only from the stages before it::
     evaluation             protocol, metrics, eval runs, stage evals, reports
     training               curriculum, PPO run and callback
     viz                    replays as pictures
+    studies                whole studies from a study file, as resumable jobs (local pool, Ray)
     cli                    the `coral` command
 
 This module re-exports the core's public names and the envs.
