@@ -280,7 +280,8 @@ def test_ray_backend_gives_the_local_backends_results(local_run: Path, tmp_path:
     ray = pytest.importorskip("ray", reason="the 'ray' extra is not installed")
     from coral.studies.ray_backend import RayBackend
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # Loopback only: the test's Ray talks to nothing but this machine.
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
     try:
         d = tmp_path / "tiny"
         backend = RayBackend(None)

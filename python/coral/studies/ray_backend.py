@@ -44,7 +44,11 @@ class RayBackend:
         self.ray = ray
         self.owns = False
         if not ray.is_initialized():
-            ray.init(address=address)
+            if address is None:
+                # A Ray of this machine alone: keep its traffic on loopback.
+                ray.init(_node_ip_address="127.0.0.1", include_dashboard=False)
+            else:
+                ray.init(address=address)
             self.owns = True
         self.runner = runner
         self.task = ray.remote(num_cpus=1, max_retries=2, retry_exceptions=True)(_attempt)
