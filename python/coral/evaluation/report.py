@@ -616,6 +616,18 @@ def _fisher_cell(succ: int, n: int, ref: tuple[int, int] | None, is_ref: bool) -
     return fisher_exact_p(succ, n, ref[0], ref[1])
 
 
+def _ablation_columns(ref: str, multi: bool) -> list[Column]:
+    """The columns both ablation tables end with: the tests against the
+    reference row ``ref``, episode counts, Wilson, seeds and IQM."""
+    cols = _test_columns(ref, multi)
+    cols += [Column("episodes", "Episodes"), Column("successes", "successes", markdown=False)]
+    cols += _wilson_columns()
+    if multi:
+        cols += [Column("seeds", "Seeds"), _iqm_column()]
+    cols.append(Column("reference", "reference", markdown=False))
+    return cols
+
+
 def factorial_table(entries: Sequence[Evaluation], extra: Sequence[Evaluation] = ()) -> Table | None:
     """The factorial ablation of the reward and distance schedules; the
     built-in policies' evaluations among ``entries`` and ``extra`` (on the
@@ -650,12 +662,7 @@ def factorial_table(entries: Sequence[Evaluation], extra: Sequence[Evaluation] =
     cols = [Column("configuration", "Configuration", align="left"), Column("reward", "Reward", align="left"),
             Column("distance", "Distance", align="left"), Column("success_pct", "P_succ (%)", 1),
             Column("route_completion_pct", "P_comp (%)", 2), Column("collision_pct", "P_coll (%)", 1, markdown=False)]
-    cols += _test_columns("Full", multi)
-    cols += [Column("episodes", "Episodes"), Column("successes", "successes", markdown=False)]
-    cols += _wilson_columns()
-    if multi:
-        cols += [Column("seeds", "Seeds"), _iqm_column()]
-    cols.append(Column("reference", "reference", markdown=False))
+    cols += _ablation_columns("Full", multi)
     pairs = [(e, e.single_map()) for es in [*cells.values(), refs] for e in es]
     notes = ["✓: the schedule advances through the curriculum stages; –: held at its Stage-4 setting. Final "
              "checkpoints on one replayed list (" + ", ".join(sorted({m['map'] for _, m in pairs})) + ")."]
@@ -706,12 +713,7 @@ def lidar_table(entries: Sequence[Evaluation], extra: Sequence[Evaluation] = ())
             Column("ang_res", "Ang. Res.", data=False), Column("ang_res_deg", "ang_res_deg", markdown=False),
             Column("obs_dim", "Obs. Dim."), Column("success_pct", "P_succ (%)", 1),
             Column("collision_pct", "P_coll (%)", 1), Column("mean_lateral_m", "e_lat (m)", 2)]
-    cols += _test_columns("64", multi)
-    cols += [Column("episodes", "Episodes"), Column("successes", "successes", markdown=False)]
-    cols += _wilson_columns()
-    if multi:
-        cols += [Column("seeds", "Seeds"), _iqm_column()]
-    cols.append(Column("reference", "reference", markdown=False))
+    cols += _ablation_columns("64", multi)
     pairs = [(e, e.single_map()) for es in [*cells.values(), refs] for e in es]
     notes = ["Bins over the 180° forward field of view (None: no LiDAR stream, 35 observation dimensions). Final "
              "checkpoints on one replayed list."]
