@@ -207,8 +207,15 @@ def test_ctrl_c_puts_running_jobs_back_to_pending(tmp_path: Path) -> None:
                 return 130
             return super().__call__(argv, cwd, log)
 
-    with pytest.raises(KeyboardInterrupt):
-        _run(tmp_path, Interrupting(), workers=1)
+    # A process started in the background by a non-interactive shell (as CI
+    # may start the tests) inherits SIGINT ignored; Ctrl-C's handler must be
+    # Python's for the signal to raise KeyboardInterrupt here.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _run(tmp_path, Interrupting(), workers=1)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     rec = read_record(tmp_path / "st", "train-coral-compact-seed1")
     assert rec is not None and rec["status"] == "pending" and "interrupted" in rec["error_tail"]
     assert _run(tmp_path, FakeRunner())["done"] == 14
