@@ -835,12 +835,11 @@ mod tests {
         assert_eq!(&a.obs()[dim..2 * dim], &b.obs()[dim..2 * dim]);
         for _ in 0..400 {
             a.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
-            let mut mine = [0.0f32; 9];
-            mine[3..6].copy_from_slice(&acts[3..6]);
-            let mut theirs = mine;
-            theirs[3..6].copy_from_slice(&acts[3..6]);
-            a.step(&mine).unwrap();
-            b.step(&theirs).unwrap();
+            // Env 1 gets the autopilot's action in both batches; the others idle.
+            let mut step = [0.0f32; 9];
+            step[3..6].copy_from_slice(&acts[3..6]);
+            a.step(&step).unwrap();
+            b.step(&step).unwrap();
             assert_eq!(&a.obs()[dim..2 * dim], &b.obs()[dim..2 * dim]);
             assert_eq!(a.done()[1], b.done()[1]);
             assert_eq!(a.started(1), b.started(1), "the next episodes of the stream follow");
