@@ -162,6 +162,20 @@ def test_fake_run_does_every_job_and_a_rerun_skips_them(tmp_path: Path) -> None:
     assert _run(tmp_path, again)["done"] == n and again.calls == []
 
 
+def test_only_runs_the_matching_jobs_and_their_dependencies(tmp_path: Path) -> None:
+    r = FakeRunner()
+    st = tmp_path / "st"
+    counts = run_study(load_study(TINY), st, LocalPool(2, r), only=["eval-coral-grid-seed1-*"])
+    assert counts["done"] == 2 and sum(counts.values()) == 2
+    assert [c[0] for c in r.calls] == ["train", "eval"] and "runs/coral-compact-seed1" in r.calls[0]
+    # the rest of the study stays pending, and a plain rerun does it
+    assert "14 jobs: 12 pending, 0 running, 2 done" in status_text(st)
+    with pytest.raises(ConfigError, match="'eval-nope-\\*': matches none of the study's 14 jobs"):
+        run_study(load_study(TINY), st, LocalPool(2, r), only=["eval-nope-*"])
+    r2 = FakeRunner()
+    assert run_study(load_study(TINY), st, LocalPool(2, r2))["done"] == 14 and len(r2.calls) == 12
+
+
 def test_interrupted_train_resumes_and_one_without_checkpoint_starts_over(tmp_path: Path) -> None:
     st = tmp_path / "st"
     a, b = st / "runs/coral-compact-seed0", st / "runs/coral-compact-seed1"

@@ -457,7 +457,7 @@ def _add_study_parser(sub: Any) -> None:
         # A terminated driver stops its jobs as Ctrl-C does.
         signal.signal(signal.SIGTERM, signal.default_int_handler)
         try:
-            counts = run_study(study, Path(args.out), backend,
+            counts = run_study(study, Path(args.out), backend, only=args.only,
                                log=None if args.quiet else lambda m: print(f"[study] {m}", file=sys.stderr, flush=True))
         finally:
             backend.close()
@@ -498,6 +498,9 @@ def _add_study_parser(sub: Any) -> None:
     r.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run the jobs as Ray tasks on the cluster at ADDRESS ('auto': the running one, 'local': a "
                         "new one on this machine); DIR must be a shared path; needs the 'ray' extra")
+    r.add_argument("--only", action="append", default=[], metavar="GLOB",
+                   help="run only the jobs whose names match GLOB (repeatable; e.g. 'train-coral-*' "
+                        "'eval-coral-*'), and the jobs they depend on; `coral study status DIR` lists the names")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.set_defaults(func=run)
     st = ssub.add_parser("status", help="every job's status, attempts and wall time")

@@ -7,6 +7,7 @@ pending. Which processes run the jobs is the backend's business
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import json
 import time
 from pathlib import Path
@@ -55,11 +56,40 @@ def _check_done_command(study_dir: Path, job: Job, rec: dict[str, Any] | None) -
                           "or use another --out")
 
 
-def run_study(study: Study, study_dir: Path, backend: Backend, log: Any = None) -> dict[str, int]:
-    """Runs every job that is not done; returns the count of jobs per status."""
+def select(jobs: list[Job], only: list[str]) -> list[Job]:
+    """The jobs whose names match one of the glob patterns, with everything
+    they depend on (in the study's order); every job when ``only`` is empty.
+    A pattern that matches no job is an error naming it, so that a typo does
+    not quietly run nothing."""
+    if not only:
+        return jobs
+    by_name = {j.name: j for j in jobs}
+    chosen: set[str] = set()
+    for pat in only:
+        hits = [j.name for j in jobs if fnmatch.fnmatchcase(j.name, pat)]
+        if not hits:
+            raise ConfigError(f"--only {pat!r}: matches none of the study's {len(jobs)} jobs "
+                              "(`coral study status DIR` lists their names)")
+        chosen.update(hits)
+    todo = list(chosen)
+    while todo:
+        for d in by_name[todo.pop()].deps:
+            if d not in chosen:
+                chosen.add(d)
+                todo.append(d)
+    return [j for j in jobs if j.name in chosen]
+
+
+def run_study(study: Study, study_dir: Path, backend: Backend, log: Any = None,
+              only: list[str] | None = None) -> dict[str, int]:
+    """Runs every job that is not done (of those ``only`` selects, see
+    :func:`select`); returns the count of the selected jobs per status."""
     say = log or (lambda msg: None)
-    jobs = expand(study)
-    write_study(study, study_dir, jobs)
+    everything = expand(study)
+    write_study(study, study_dir, everything)
+    jobs = select(everything, list(only or []))
+    if len(jobs) < len(everything):
+        say(f"--only: {len(jobs)} of {len(everything)} jobs selected")
     status: dict[str, str] = {}
     for j in jobs:
         rec = read_record(study_dir, j)
