@@ -166,7 +166,8 @@ def test_baseline_trains_saves_and_evaluates(world: World, system: str, tmp_path
     frames = np.random.default_rng(0).integers(0, len(vae_mod.camera_classes()), (30, 80, 160), dtype=np.uint8)
     res = train_vae(frames, VaeParams(latent_dim=get_system(system).latent_dim, max_epochs=1, batch_size=10), tmp_path / "vae",
                     progress=False)
-    cfg = load_config(overrides={"train.stage_eval_episodes": 1, "train.episode_step_limit": 60,
+    cfg = load_config(overrides={"train.stage_eval_episodes": 1, "train.stage_eval_min_steps": 0,
+                                 "train.episode_step_limit": 60,
                                  "train.checkpoint_every_steps": 0})
     out = tmp_path / "run"
     train(RunSpec(config=cfg, map="compact", out=out, seed=0, total_steps=2048, progress=False, system=system,

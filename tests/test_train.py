@@ -16,6 +16,7 @@ from coral.training.train import RunSpec, train
 
 TINY = {
     "train.stage_eval_episodes": 2,
+    "train.stage_eval_min_steps": 0,
     "train.episode_step_limit": 150,
     "train.checkpoint_every_steps": 2048,
 }

@@ -333,11 +333,16 @@ def test_stage_evaluations_scale_with_a_short_budget() -> None:
     assert stage_eval_episodes(cfg, 500_000) == 10, "the paper's budget: the paper's 10"
     assert stage_eval_episodes(cfg, 1_000_000) == 10
     assert stage_eval_episodes(cfg, 250_000) == 5
-    assert stage_eval_episodes(cfg, 8192) == 2, "at least 2"
+    assert stage_eval_episodes(cfg, 60_000) == 2, "at least 2"
+    assert stage_eval_episodes(cfg, 8192) == 0, "none below train.stage_eval_min_steps (50k)"
+    always = load_config(overrides={"train.stage_eval_min_steps": 0})
+    assert stage_eval_episodes(always, 8192) == 2
     off = load_config(overrides={"train.stage_eval_episodes": 0})
     assert stage_eval_episodes(off, 8192) == 0
     with pytest.raises(ConfigError, match="stage_eval_episodes"):
         load_config(overrides={"train.stage_eval_episodes": -1})
+    with pytest.raises(ConfigError, match="stage_eval_min_steps = -1"):
+        load_config(overrides={"train.stage_eval_min_steps": -1})
 
 
 def test_vehicle_config_reaches_the_simulator() -> None:

@@ -161,6 +161,9 @@ class Train:
     #: CORAL's training episodes end on a red light run, from the first stage
     #: whose rule-compliance weight is positive (false = never, the paper).
     red_light_end: bool
+    #: Runs shorter than this (steps) skip the stage evaluations (0: every
+    #: run evaluates); runs recorded before the key evaluated at any budget.
+    stage_eval_min_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -331,6 +334,8 @@ def _validate(c: Config, src: str) -> None:
         raise bad("train.total_steps", t.total_steps, "must be >= 1")
     if t.stage_eval_episodes < 0:
         raise bad("train.stage_eval_episodes", t.stage_eval_episodes, "must be >= 0 (0 = no stage evaluations)")
+    if t.stage_eval_min_steps < 0:
+        raise bad("train.stage_eval_min_steps", t.stage_eval_min_steps, "must be >= 0 (0 = evaluate at any budget)")
     if t.lidar_bins < 0:
         raise bad("train.lidar_bins", t.lidar_bins, "must be >= 0")
     if not (math.isfinite(t.overspeed_end_mps) and t.overspeed_end_mps >= 0):

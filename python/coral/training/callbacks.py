@@ -154,6 +154,10 @@ class CoralCallback(BaseCallback):
         every = self.cfg.train.checkpoint_every_steps
         self.next_checkpoint = (self.num_timesteps // every + 1) * every if every > 0 else 1 << 62
         self.apply_stage(self.num_timesteps)
+        floor = self.cfg.train.stage_eval_min_steps
+        if self.cfg.train.stage_eval_episodes and stage_eval_episodes(self.cfg, self.cur.total_steps) == 0:
+            self.say(f"no stage evaluations: {self.cur.total_steps:,} steps is under train.stage_eval_min_steps "
+                     f"({floor:,}; --set train.stage_eval_min_steps=0 keeps them)")
 
     def _on_step(self) -> bool:
         step = self.num_timesteps
@@ -232,9 +236,12 @@ def stage_eval_episodes(cfg: Config, total_steps: int) -> int:
     paper's 10) for a run of the full budget or longer, and in proportion
     for a shorter one (but at least 2, so that a stage's cell still pools
     4), so that a short run spends its time on training rather than on ten
-    fixed-size evaluations; 0 turns them off."""
+    fixed-size evaluations; none for a run shorter than
+    ``train.stage_eval_min_steps``; 0 turns them off."""
     n = cfg.train.stage_eval_episodes
     budget = cfg.curriculum.budget_steps
+    if total_steps < cfg.train.stage_eval_min_steps:
+        return 0
     if n == 0 or total_steps >= budget:
         return n
     return min(n, max(MIN_STAGE_EVAL_EPISODES, math.ceil(n * total_steps / budget)))
