@@ -30,6 +30,10 @@ from coral.systems import get_system  # noqa: E402
 from coral.training.train import RunSpec, train
 
 SYSTEMS = ("coral", "e2e_ppo", "curla_ppo")
+#: Models exported besides one per system: CORAL with each bounded action
+#: distribution (ppo.action_dist), one on the steer/accel space.
+VARIANTS = {"coral-beta-accel": {"ppo.action_dist": "beta", "ppo.action_space": "steer_accel"},
+            "coral-squashed": {"ppo.action_dist": "squashed_gaussian"}}
 #: One PPO update of 4 x 64 steps: enough for VecNormalize statistics and
 #: weights that differ from their initialization.
 TINY = {"train.stage_eval_episodes": 0, "train.episode_step_limit": 60, "train.checkpoint_every_steps": 0,
@@ -64,6 +68,13 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, 
         onnx = base / f"{system}.onnx"
         assert main(["export", "--model", str(run), "--onnx", str(onnx)]) == 0
         out[system] = (run, onnx)
+    for name, keys in VARIANTS.items():
+        run = base / name
+        train(RunSpec(config=load_config(overrides={**TINY, **keys}), map="compact", out=run, seed=0, total_steps=256,
+                      progress=False))
+        onnx = base / f"{name}.onnx"
+        assert main(["export", "--model", str(run), "--onnx", str(onnx)]) == 0
+        out[name] = (run, onnx)
     return out
 
 
@@ -85,10 +96,11 @@ def record(world: World, torch_policy: Any, onnx_policy: OnnxPolicy) -> tuple[np
     return np.concatenate(t_rows), np.concatenate(o_rows)
 
 
-@pytest.mark.parametrize("system", SYSTEMS)
+@pytest.mark.parametrize("model", SYSTEMS + tuple(VARIANTS))
 def test_onnx_actions_equal_the_torch_policy(world: World, exported: dict[str, tuple[Path, Path]],
-                                             system: str) -> None:
-    run, onnx = exported[system]
+                                             model: str) -> None:
+    run, onnx = exported[model]
+    system = "coral" if model in VARIANTS else model
     tp, op = load_policy(run), load_onnx_policy(onnx)
     assert op.system == system and op.env_config == {**tp.env_config, "lidar": {"n_bins": op.lidar_bins}}
     t_obs, o_obs = record(world, tp, op)
@@ -101,7 +113,7 @@ def test_onnx_actions_equal_the_torch_policy(world: World, exported: dict[str, t
         assert o_obs.shape[1] - frame_px == op.obs_dim
     t_act, o_act = tp(t_obs), op(o_obs)
     err = float(np.abs(o_act - t_act).max())
-    print(f"{system}: max |onnx - torch| = {err:.3g} over {N_OBS} observations")
+    print(f"{model}: max |onnx - torch| = {err:.3g} over {N_OBS} observations")
     assert err <= 1e-5
     assert np.all(o_act >= [-1, 0, 0]) and np.all(o_act <= [1, 1, 1])
     # The recorded states are varied: the actions are not all one value.

@@ -54,6 +54,12 @@ class Ppo:
     normalize_reward: bool
     #: Initial log standard deviation of the Gaussian policy.
     log_std_init: float
+    #: The policy's action distribution (:data:`ACTION_DISTS`); runs
+    #: recorded before the key used SB3's Gaussian.
+    action_dist: str = "gaussian"
+    #: What the policy acts on (:data:`ACTION_SPACE_NAMES`,
+    #: :mod:`coral.envs.actions`); the paper's three actions before the key.
+    action_space: str = "steer_throttle_brake"
 
 
 @dataclass(frozen=True)
@@ -346,6 +352,10 @@ def _validate(c: Config, src: str) -> None:
         raise bad("ppo.log_std_init", c.ppo.log_std_init, "must be finite")
     if c.policy.activation not in ACTIVATIONS:
         raise bad("policy.activation", c.policy.activation, f"one of {sorted(ACTIVATIONS)}")
+    if c.ppo.action_dist not in ACTION_DISTS:
+        raise bad("ppo.action_dist", c.ppo.action_dist, f"one of {', '.join(ACTION_DISTS)}")
+    if c.ppo.action_space not in ACTION_SPACE_NAMES:
+        raise bad("ppo.action_space", c.ppo.action_space, f"one of {', '.join(ACTION_SPACE_NAMES)}")
     if c.vehicle.model not in VEHICLE_MODELS:
         raise bad("vehicle.model", c.vehicle.model, f"one of {', '.join(VEHICLE_MODELS)}")
     _validate_baselines(c.baselines, bad)
@@ -397,6 +407,10 @@ def _validate_baselines(b: Baselines, bad: Any) -> None:
 
 
 ACTIVATIONS = {"relu", "tanh", "elu"}
+#: ``ppo.action_dist`` (:mod:`coral.systems.distributions`).
+ACTION_DISTS = ("gaussian", "squashed_gaussian", "beta")
+#: ``ppo.action_space`` (:mod:`coral.envs.actions`).
+ACTION_SPACE_NAMES = ("steer_throttle_brake", "steer_accel")
 
 
 def _merge_tables(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

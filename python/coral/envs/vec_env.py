@@ -15,6 +15,7 @@ from coral.sim.quantities import TRUNCATED
 from coral.sim.layout import action_space
 from coral.rewards.base import RewardArg, release_reward
 from coral.envs.gym_env import _config_json, build, list_used_up
+from coral.envs.actions import ActionSpace
 from coral.envs.observed import F32, Observer
 
 
@@ -331,3 +332,21 @@ class ObservedVecEnv(VecEnvWrapper):
             for j, i in enumerate(ended):
                 infos[i]["terminal_observation"] = term[j]
         return obs, rewards, dones, infos
+
+
+class ActionSpaceVecEnv(VecEnvWrapper):
+    """A VecEnv whose actions are ``space``'s (``ppo.action_space``), passed
+    on as the simulator's (:mod:`coral.envs.actions`)."""
+
+    def __init__(self, venv: VecEnv, space: ActionSpace) -> None:
+        super().__init__(venv, action_space=space.space())
+        self.mapping = space
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self.venv.step_async(self.mapping.to_sim(actions))
+
+    def step_wait(self) -> VecEnvStepReturn:
+        return self.venv.step_wait()

@@ -2,9 +2,10 @@
 playing them without pickle or torch (``coral eval --onnx``).
 
 * :mod:`coral.export.onnx` writes one graph: the deterministic actor with
-  the model's observation normalization baked in and its actions clipped to
-  the action box, as stable-baselines3's ``predict(deterministic=True)``
-  gives them; for a camera baseline the frozen VAE encoder is inside the
+  the model's observation normalization baked in and its actions in the
+  action box, as stable-baselines3's ``predict(deterministic=True)``
+  gives them, mapped to the simulator's (steer, throttle, brake) where the
+  policy acts on another space (``coral.action_space``); for a camera baseline the frozen VAE encoder is inside the
   same graph, which then takes the camera frame (class ids) and the
   non-image part of the observation.
 * :mod:`coral.export.runtime` loads such a file with onnxruntime (CPU),
@@ -37,7 +38,7 @@ ACTION_NAMES = ("steer", "throttle", "brake")
 METADATA_KEYS = (
     "coral.format", "coral.system", "coral.observation_layout_version", "coral.observation_layout",
     "coral.lidar_bins", "coral.env_config", "coral.aux_scales", "coral.camera", "coral.inputs", "coral.outputs",
-    "coral.action_box", "coral.obs_normalization", "coral.source",
+    "coral.action_box", "coral.action_space", "coral.obs_normalization", "coral.source",
 )
 
 

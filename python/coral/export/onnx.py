@@ -8,9 +8,14 @@ The graph computes what :class:`coral.models.LoadedPolicy` computes:
 2. VecNormalize's observation normalization as ``normalize_obs`` does it:
    ``clip((obs - mean) / sqrt(var + epsilon), -clip_obs, clip_obs)`` in
    float64, then float32;
-3. the actor's Gaussian mean (``predict(deterministic=True)``), clipped to
-   the action box (stable-baselines3 clips, it does not squash; its export
-   example leaves the clip out).
+3. the actor's deterministic action as ``predict(deterministic=True)``
+   gives it: the Gaussian's mean clipped to the action box
+   (stable-baselines3 clips, it does not squash; its export example leaves
+   the clip out), or a bounded distribution's scaled to it
+   (:func:`coral.systems.distributions.deterministic_box_actions`);
+4. for a policy on another action space than the simulator's
+   (``ppo.action_space``), the mapping to steer, throttle and brake
+   (:mod:`coral.envs.actions`).
 
 Everything needed to play the file is in its ``metadata_props`` (JSON
 values, see :data:`coral.export.METADATA_KEYS`).
@@ -27,6 +32,7 @@ from typing import Any, cast
 
 import numpy as np
 
+from coral.envs.actions import ACTION_SPACES, DEFAULT_ACTION_SPACE
 from coral.export import (ACTION_NAMES, ACTION_OUTPUT, CAMERA_INPUT, FORMAT, OBS_INPUT, OBSERVATION_LAYOUT_VERSION,
                           require)
 
@@ -39,10 +45,12 @@ def _actor_module(policy: Any, vae: Any | None) -> Any:
     import torch
     from torch import nn
 
+    from coral.systems.distributions import action_box, deterministic_box_actions
+
     sb3 = policy.model.policy
     norm = policy.norm
-    low = torch.as_tensor(np.asarray(policy.model.action_space.low, dtype=np.float32))
-    high = torch.as_tensor(np.asarray(policy.model.action_space.high, dtype=np.float32))
+    low, high = action_box(sb3)
+    linear, folded = (torch.as_tensor(m) for m in policy.action_space.matrices())
 
     normalize = norm is not None and bool(norm.norm_obs)
     if normalize:
@@ -67,8 +75,10 @@ def _actor_module(policy: Any, vae: Any | None) -> Any:
             if normalize:
                 obs = torch.clamp((obs.to(torch.float64) - mean) / std, -clip_obs, clip_obs).to(torch.float32)
             features = self.sb3.extract_features(obs, self.sb3.pi_features_extractor)
-            actions = self.sb3.action_net(self.sb3.mlp_extractor.forward_actor(features))
-            return torch.maximum(torch.minimum(actions, high), low)
+            a = deterministic_box_actions(self.sb3, self.sb3.mlp_extractor.forward_actor(features), low, high)
+            if policy.action_space.name == DEFAULT_ACTION_SPACE:
+                return a
+            return a @ linear + torch.abs(a) @ folded
 
     class CameraActor(Actor):
         def forward(self, camera: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
@@ -109,7 +119,7 @@ def _metadata(policy: Any, model_dir: Path, bins: int) -> dict[str, Any]:
     if norm is not None and norm.norm_obs:
         normalization = {"kind": "vecnormalize", "epsilon": float(norm.epsilon), "clip_obs": float(norm.clip_obs),
                          "baked_in": True}
-    space = policy.model.action_space
+    sim = ACTION_SPACES[DEFAULT_ACTION_SPACE]  # the graph's output, whatever the policy acts on
     scales = getattr(obs_, "scales", None)
     return {
         "coral.format": FORMAT,
@@ -124,8 +134,9 @@ def _metadata(policy: Any, model_dir: Path, bins: int) -> dict[str, Any]:
         "coral.camera": camera,
         "coral.inputs": inputs,
         "coral.outputs": [{"name": ACTION_OUTPUT, "dtype": "float32", "shape": ["n", len(ACTION_NAMES)]}],
-        "coral.action_box": {"names": list(ACTION_NAMES), "low": [float(x) for x in space.low],
-                             "high": [float(x) for x in space.high]},
+        "coral.action_box": {"names": list(ACTION_NAMES), "low": list(sim.low), "high": list(sim.high)},
+        # The policy's own actions, mapped to the simulator's inside the graph.
+        "coral.action_space": policy.action_space.name,
         "coral.obs_normalization": normalization,
         "coral.source": {"model_sha256": file_sha256(model_dir / MODEL_FILE), "coral_version": __version__},
     }

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 
 from coral._sim import ConfigError
+from coral.envs.actions import DEFAULT_ACTION_SPACE
 from coral.envs.observed import Observer
 from coral.rewards.base import RewardFn
 from coral.sim.layout import ObservationLayout
@@ -59,6 +60,8 @@ class ModelSystem:
     lidar_bins: int | None
     env_config: dict[str, Any]
     observer: Observer | None
+    #: What the policy's actions are (:mod:`coral.envs.actions`).
+    action_space: str = DEFAULT_ACTION_SPACE
 
 
 class System:
@@ -140,7 +143,8 @@ class System:
     def write_model_files(self, dest: Path, cfg: Config, vae_path: Path | None) -> None:
         """``system.json`` (and the VAE) into a model directory being written."""
         doc: dict[str, Any] = {"system": self.name, "lidar_bins": self.lidar_bins(cfg),
-                               "env_config": self.model_env(cfg), **self.model_doc(cfg)}
+                               "env_config": self.model_env(cfg), "action_space": cfg.ppo.action_space,
+                               **self.model_doc(cfg)}
         if vae_path is not None:
             shutil.copyfile(vae_path, dest / VAE_FILE)
             doc["vae"] = VAE_FILE
@@ -148,11 +152,12 @@ class System:
 
     def played(self, model_dir: Path, doc: dict[str, Any]) -> ModelSystem:
         """How to play a model saved with ``system.json`` = ``doc``."""
-        return ModelSystem(self.name, int(doc.get("lidar_bins", 64)), played_env(doc), None)
+        return ModelSystem(self.name, int(doc.get("lidar_bins", 64)), played_env(doc), None,
+                           str(doc.get("action_space", DEFAULT_ACTION_SPACE)))
 
     def playing(self, cfg: Config, observer: Observer) -> ModelSystem:
         """How to play the policy being trained (stage evaluations)."""
-        return ModelSystem(self.name, self.lidar_bins(cfg), self.model_env(cfg), observer)
+        return ModelSystem(self.name, self.lidar_bins(cfg), self.model_env(cfg), observer, cfg.ppo.action_space)
 
 
 #: The vehicle of models saved before ``system.json`` named one: they were

@@ -67,7 +67,7 @@ class CoralSystem(System):
         return vec  # the simulator's vector is the observation
 
     def playing(self, cfg: Config, observer: Observer) -> ModelSystem:
-        return ModelSystem(self.name, self.lidar_bins(cfg), self.model_env(cfg), None)
+        return ModelSystem(self.name, self.lidar_bins(cfg), self.model_env(cfg), None, cfg.ppo.action_space)
 
 
 SYSTEM = CoralSystem()

@@ -8,6 +8,7 @@ from typing import Any, Callable
 import numpy as np
 import numpy.typing as npt
 
+from coral.envs.actions import DEFAULT_ACTION_SPACE, get_action_space
 from coral.systems.base import ModelSystem, played_env, read_system_doc
 
 #: Maps a batch of observations (n, obs_dim) to deterministic actions (n, 3).
@@ -31,7 +32,8 @@ class LoadedPolicy:
     """A saved model's deterministic policy, with its observation
     normalization applied (as during training).
 
-    Calling it maps observations ``(n, obs_dim)`` to actions ``(n, 3)``.
+    Calling it maps observations ``(n, obs_dim)`` to the simulator's actions
+    ``(n, 3)`` (through the model's action space, ``ppo.action_space``).
     ``observer`` builds those observations from a batch env (``None``: the
     simulator's vector, CORAL) and ``env_config`` holds the env keys the
     model's system needs (see :mod:`coral.systems`); :func:`coral.evaluation.protocol.
@@ -45,13 +47,16 @@ class LoadedPolicy:
         self.observer = system.observer
         self.lidar_bins: int | None = system.lidar_bins
         self.env_config: dict[str, Any] = dict(system.env_config)
+        #: The policy's actions, mapped to the simulator's by ``__call__``.
+        self.action_space = get_action_space(system.action_space)
         if system.lidar_bins is not None:
             self.env_config["lidar"] = {"n_bins": system.lidar_bins}
 
     def __call__(self, obs: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         o = self.norm.normalize_obs(obs) if self.norm is not None else obs
         actions, _ = self.model.predict(o, deterministic=True)
-        return np.asarray(actions, dtype=np.float32)
+        a = np.asarray(actions, dtype=np.float32)
+        return a if self.action_space.name == DEFAULT_ACTION_SPACE else self.action_space.to_sim(a)
 
 
 def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:

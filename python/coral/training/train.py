@@ -35,7 +35,8 @@ from coral.common.provenance import provenance, world_hash
 from coral.config import Config, as_dict, config_from_dict, load_config
 from coral.training.curriculum import Curriculum
 from coral.sim.maps import load_world
-from coral.envs.vec_env import CoralVecEnv
+from coral.envs.actions import DEFAULT_ACTION_SPACE, get_action_space
+from coral.envs.vec_env import ActionSpaceVecEnv, CoralVecEnv
 from coral.systems import VAE_FILE, System, get_system
 from coral.systems.models import MODEL_FILE, NORMALIZE_FILE
 from coral.training.callbacks import STATE_FILE, CoralCallback, truncate_progress
@@ -224,7 +225,10 @@ def train(run: RunSpec) -> Path:
         vae = load_vae(run.vae)
         system.check_vae(vae, run.vae)
     observer = system.observer(cfg, vec.layout, vae)
-    monitored = VecMonitor(system.observe(vec, observer))
+    acting: Any = system.observe(vec, observer)
+    if cfg.ppo.action_space != DEFAULT_ACTION_SPACE:
+        acting = ActionSpaceVecEnv(acting, get_action_space(cfg.ppo.action_space))
+    monitored = VecMonitor(acting)
     norm: VecNormalize | None
     if ckpt is not None and (ckpt / NORMALIZE_FILE).is_file():
         norm = VecNormalize.load(str(ckpt / NORMALIZE_FILE), monitored)
@@ -247,11 +251,18 @@ def train(run: RunSpec) -> Path:
     else:
         out.mkdir(parents=True, exist_ok=True)
         p = cfg.ppo
+        policy: Any = "MlpPolicy"
+        dist_kwargs: dict[str, Any] = {}
+        if p.action_dist != "gaussian":
+            from coral.systems.distributions import CoralPolicy
+
+            policy, dist_kwargs = CoralPolicy, {"action_dist": p.action_dist}
         model = PPO(
-            "MlpPolicy", env, learning_rate=p.learning_rate, n_steps=p.n_steps // n_envs, batch_size=p.batch_size,
+            policy, env, learning_rate=p.learning_rate, n_steps=p.n_steps // n_envs, batch_size=p.batch_size,
             n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
             ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm,
-            policy_kwargs={**system.policy_kwargs(cfg, vec.layout), "log_std_init": p.log_std_init},
+            policy_kwargs={**system.policy_kwargs(cfg, vec.layout), "log_std_init": p.log_std_init,
+                           **dist_kwargs},
             tensorboard_log=tb, seed=run.seed, device="cpu",
             verbose=0,
         )

@@ -1,0 +1,148 @@
+"""The policy's action distributions (ppo.action_dist) and action spaces
+(ppo.action_space): densities against closed forms and torch.distributions,
+samples inside the box, the deterministic action, the steer/accel mapping,
+and train -> save -> load -> eval with each."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from coral._sim import ConfigError, InputError  # noqa: E402
+from coral.cli import main  # noqa: E402
+from coral.config import ACTION_DISTS, ACTION_SPACE_NAMES, load_config  # noqa: E402
+from coral.envs.actions import ACTION_SPACES, get_action_space  # noqa: E402
+from coral.systems.distributions import BetaDistribution, CoralPolicy, action_box, deterministic_box_actions  # noqa: E402
+from coral.systems.models import load_policy  # noqa: E402
+from coral.training.train import RunSpec, train  # noqa: E402
+
+
+def _inv_softplus(y: float) -> float:
+    return math.log(math.expm1(y))
+
+
+def _beta(alpha: list[float], beta: list[float]) -> BetaDistribution:
+    """A BetaDistribution whose concentrations are exactly alpha and beta."""
+    params = torch.tensor([[_inv_softplus(a - 1.0) for a in alpha] + [_inv_softplus(b - 1.0) for b in beta]],
+                          dtype=torch.float64)
+    return BetaDistribution(len(alpha)).proba_distribution(params)
+
+
+def test_beta_log_prob_entropy_and_mean_on_hand_picked_values() -> None:
+    d = _beta([2.0, 1.5], [3.0, 1.5])
+    # y = 2u - 1: the density of y is that of u = 0.6 (Beta(2, 3): 12 u (1-u)^2 = 1.152) over 2,
+    # and of u = 0.5 under Beta(1.5, 1.5) (density 8 sqrt(u (1-u)) / pi = 4 / pi) over 2.
+    y = torch.tensor([[0.2, 0.0]], dtype=torch.float64)
+    expected = math.log(1.152 / 2) + math.log(4 / math.pi / 2)
+    assert d.log_prob(y).item() == pytest.approx(expected, rel=1e-9)
+    ref = [torch.distributions.Beta(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64))
+           for a, b in ((2.0, 3.0), (1.5, 1.5))]
+    assert d.entropy().item() == pytest.approx(sum(r.entropy().item() + math.log(2) for r in ref), rel=1e-9)
+    # the deterministic action is the mean: 2 * 2/5 - 1 and 0
+    np.testing.assert_allclose(d.mode().numpy(), [[-0.2, 0.0]], atol=1e-12)
+    # log-probabilities stay finite at the ends of the interval
+    assert torch.isfinite(d.log_prob(torch.tensor([[-1.0, 1.0]], dtype=torch.float64))).all()
+
+
+def test_beta_samples_stay_in_the_interval_and_follow_the_density() -> None:
+    torch.manual_seed(0)
+    d = _beta([2.0, 5.0], [3.0, 1.2])
+    s = torch.stack([d.sample()[0] for _ in range(4000)])
+    assert float(s.min()) >= -1.0 and float(s.max()) <= 1.0
+    # sample means of 2u - 1 against 2 a / (a + b) - 1
+    np.testing.assert_allclose(s.mean(0).numpy(), [2 * 2 / 5 - 1, 2 * 5 / 6.2 - 1], atol=0.03)
+
+
+def test_squashed_gaussian_log_prob_matches_torch_tanh_transform() -> None:
+    from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
+
+    mean = torch.tensor([[0.3, -1.2]], dtype=torch.float64)
+    log_std = torch.tensor([-0.5, 0.2], dtype=torch.float64)
+    d = SquashedDiagGaussianDistribution(2).proba_distribution(mean, log_std)
+    ref = torch.distributions.TransformedDistribution(torch.distributions.Normal(mean, log_std.exp()),
+                                                      [torch.distributions.TanhTransform()])
+    a = torch.tensor([[0.5, -0.9]], dtype=torch.float64)
+    # SB3 adds epsilon = 1e-6 inside log(1 - a^2): a relative error of ~1e-6
+    assert d.log_prob(a).item() == pytest.approx(ref.log_prob(a).sum().item(), abs=1e-4)
+    np.testing.assert_allclose(d.mode().numpy(), np.tanh(mean.numpy()), atol=1e-12)
+
+
+@pytest.mark.parametrize("dist", ["squashed_gaussian", "beta"])
+@pytest.mark.parametrize("space", ACTION_SPACE_NAMES)
+def test_policy_samples_and_deterministic_actions_are_in_the_box(dist: str, space: str) -> None:
+    box = get_action_space(space).space()
+    obs_space = gym.spaces.Box(-10.0, 10.0, (7,), dtype=np.float32)
+    torch.manual_seed(0)
+    policy = CoralPolicy(obs_space, box, lambda _: 1e-4, net_arch=[16], action_dist=dist)
+    obs = np.random.default_rng(0).normal(0.0, 3.0, (256, 7)).astype(np.float32)
+    for deterministic in (False, True):
+        a, _ = policy.predict(obs, deterministic=deterministic)
+        assert a.shape == (256, box.shape[0])
+        assert np.all(a >= box.low) and np.all(a <= box.high), (dist, space, deterministic)
+    with torch.no_grad():
+        latent = policy.mlp_extractor.forward_actor(policy.extract_features(torch.as_tensor(obs),
+                                                                              policy.pi_features_extractor))
+        det = deterministic_box_actions(policy, latent, *action_box(policy)).numpy()
+    np.testing.assert_allclose(det, policy.predict(obs, deterministic=True)[0], atol=1e-6)
+    # training starts near the centre of the box: for steer_accel, coasting
+    assert np.abs(det.mean(0) - (box.low + box.high) / 2).max() < 0.1
+
+
+def test_unknown_distribution_or_space_is_refused_naming_the_key() -> None:
+    assert set(ACTION_SPACES) == set(ACTION_SPACE_NAMES)
+    assert ACTION_DISTS[0] == "gaussian"
+    with pytest.raises(ConfigError, match="ppo.action_dist = 'laplace': one of gaussian, squashed_gaussian, beta"):
+        load_config(overrides={"ppo.action_dist": "laplace"})
+    with pytest.raises(ConfigError, match="ppo.action_space = 'pedals'"):
+        load_config(overrides={"ppo.action_space": "pedals"})
+    cfg = load_config()
+    assert (cfg.ppo.action_dist, cfg.ppo.action_space) == ("gaussian", "steer_throttle_brake"), "the paper's"
+
+
+def test_steer_accel_maps_to_steer_throttle_brake() -> None:
+    s = get_action_space("steer_accel")
+    a = np.array([[0.3, 0.8], [-1.0, -0.25], [0.0, 0.0], [1.0, -1.0]], dtype=np.float32)
+    # exact in float32
+    np.testing.assert_array_equal(s.to_sim(a), np.array([[0.3, 0.8, 0.0], [-1.0, 0.0, 0.25], [0.0, 0.0, 0.0],
+                                                         [1.0, 0.0, 1.0]], dtype=np.float32))
+    ident = get_action_space("steer_throttle_brake")
+    b = np.array([[0.1, 0.2, 0.3]], dtype=np.float32)
+    np.testing.assert_array_equal(ident.to_sim(b), b)
+    with pytest.raises(InputError, match="steer_accel: action accel of env 1 is nan"):
+        s.to_sim(np.array([[0.0, 0.0], [0.0, np.nan]], dtype=np.float32))
+    with pytest.raises(InputError, match=r"expected actions of shape \(n, 2\)"):
+        s.to_sim(b)
+
+
+TINY = {"train.stage_eval_episodes": 0, "train.episode_step_limit": 80, "train.checkpoint_every_steps": 0,
+        "ppo.n_steps": 512, "ppo.batch_size": 128, "ppo.n_epochs": 2, "train.n_envs": 4}
+
+
+@pytest.mark.parametrize("dist,space", [("beta", "steer_accel"), ("squashed_gaussian", "steer_throttle_brake"),
+                                        ("gaussian", "steer_accel")])
+def test_train_save_load_and_eval_with_each_distribution(tmp_path: Path, dist: str, space: str) -> None:
+    cfg = load_config(overrides={**TINY, "ppo.action_dist": dist, "ppo.action_space": space})
+    run = tmp_path / "run"
+    train(RunSpec(config=cfg, map="compact", out=run, seed=0, total_steps=1024, progress=False))
+    doc = json.loads((run / "final" / "system.json").read_text())
+    assert doc["action_space"] == space
+    p = load_policy(run)
+    assert p.action_space.name == space
+    assert type(p.model.policy).__name__ == ("ActorCriticPolicy" if dist == "gaussian" else "CoralPolicy")
+    assert getattr(p.model.policy, "action_dist_name", "gaussian") == dist
+    assert p.model.action_space.shape == (get_action_space(space).dim,)
+    # the loaded policy acts on the simulator's three actions
+    a = p(np.zeros((5, 99), dtype=np.float32))
+    assert a.shape == (5, 3) and np.all(a >= [-1, 0, 0]) and np.all(a <= [1, 1, 1])
+    out = tmp_path / "eval"
+    assert main(["eval", "--model", str(run), "--maps", "compact", "--n", "2", "--d-min", "20", "--d-max", "40",
+                 "--envs", "2", "--out", str(out), "--quiet"]) == 0
+    results = (out / "compact" / "results.jsonl").read_text().splitlines()
+    assert len(results) == 2
