@@ -213,6 +213,17 @@ def test_rule_terms_active_from_stage_2_with_ramp() -> None:
     assert r.last_terms["rules"][0] == 0.0
     call(r, rows(1, red_resume=1.0, speed=1.0))
     assert r.last_terms["rules"][0] == 1.0, "resume bonus"
+    # No resumption without a stop: met red, never stopped, crossed on green.
+    r.reset(1)
+    call(r, rows(1, in_stop_zone=1.0, speed=4.0))
+    call(r, rows(1, red_resume=1.0, speed=4.0))
+    assert r.last_terms["rules"][0] == 0.0, "no resume bonus without stopping"
+    # Stopped at one light, ran the next: the stop does not carry over.
+    r.reset(1)
+    call(r, rows(1, in_stop_zone=1.0, speed=0.0))
+    call(r, rows(1, red_resume=1.0, speed=3.0))
+    call(r, rows(1, red_resume=1.0, speed=3.0))
+    assert r.last_terms["rules"][0] == 0.0, "one stop, one resumption"
 
 
 def test_terminal_rewards_and_clipping() -> None:

@@ -49,8 +49,9 @@ pub enum Q {
     RedViolation,
     /// 1 on the first step a red light was met within the stop zone.
     RedEncounter,
-    /// 1 on the step a stop line was crossed on green or yellow after having
-    /// been held in the stop zone on red (resuming correctly).
+    /// 1 on the step a stop line was crossed on green after its light was
+    /// met red within the stop zone (the reward pays its resume bonus only
+    /// where the car had also stopped there).
     RedResume,
     /// Remaining route distance d_t, m.
     RouteRemaining,

@@ -59,6 +59,9 @@ class StageAwareReward:
         self.idle = np.zeros(n_envs, dtype=np.int64)
         self.prev_action = np.zeros((n_envs, 3))
         self.held = np.zeros(n_envs, dtype=bool)
+        #: Came to rest in the stop zone of the red light ahead (cleared when
+        #: its line is crossed): what makes crossing on green a resumption.
+        self.stopped_red = np.zeros(n_envs, dtype=bool)
         self.sums = {t: np.zeros(n_envs) for t in TERMS + EXTRA}
         self.finished_terms = {}
 
@@ -128,8 +131,14 @@ class StageAwareReward:
         in_zone = _col(q, "in_stop_zone") > 0.5
         stopped = in_zone & (_col(q, "speed") < r.stop_speed_mps) & ~self.held
         self.held = (self.held | stopped) & in_zone
+        self.stopped_red |= stopped
+        # The paper's "resuming on green" after "stopping correctly": the
+        # simulator's red_resume (crossed on green after meeting the light
+        # red) counts only if the car had stopped for it.
+        resumed = (_col(q, "red_resume") > 0.5) & self.stopped_red
+        self.stopped_red &= (_col(q, "red_resume") <= 0.5) & (_col(q, "red_violation") <= 0.5)
         return (r.red_violation * (_col(q, "red_violation") > 0.5) + r.stop_bonus * stopped
-                + r.resume_bonus * (_col(q, "red_resume") > 0.5))
+                + r.resume_bonus * resumed)
 
     def terminal(self, q: npt.NDArray[np.float32], reasons: npt.NDArray[np.uint8]) -> F:
         t = self.cfg.terminal
@@ -175,4 +184,5 @@ class StageAwareReward:
         self.idle[ended] = 0
         self.prev_action[ended] = 0.0
         self.held[ended] = False
+        self.stopped_red[ended] = False
         return terms["total"].astype(np.float32)

@@ -388,7 +388,11 @@ impl Env {
                     red_encounter = true;
                     self.red_encounters += 1;
                 }
-            } else if self.red_met {
+            } else if self.red_met && state == LightState::Green {
+                // Resuming on green after a red met in the stop zone (the
+                // paper's "resuming on green"; crossing on yellow is not a
+                // resumption). Whether the car had stopped is the reward's
+                // business: it knows its stopping speed.
                 red_resume = true;
             }
             self.next_stop += 1;

@@ -199,6 +199,46 @@ fn stopping_at_red_is_an_encounter_without_violation_and_not_stuck() {
     assert_eq!(r.q(Q::LightState), 3.0);
 }
 
+/// Stops before the red light's line, waits for `go_on`, then drives on;
+/// the steps at which `red_resume` was 1.
+fn resume_run(go_on: f32) -> Vec<usize> {
+    let o = NetOpts { lights: true, ..Default::default() };
+    let w = world(test_maps::four_way(80.0, &o), vec![]);
+    let map = &w.map;
+    let (lane, _) = lane_at(map, Vec2::new(-20.0, -1.75), 0.0);
+    let (light, _) = map.stop_on_lane(lane).expect("eastbound approach has a stop line");
+    let ctrl = &map.controllers()[light.controller as usize];
+    let mut offsets = vec![0.0; map.controllers().len()];
+    offsets[light.controller as usize] = ctrl.group_offsets_s[light.group as usize] + ctrl.timing.green_s + ctrl.timing.yellow_s + 1.0;
+    let ep = episode(&w, Vec2::new(-40.0, -1.75), Vec2::new(40.0, -1.75), 0.0, 0.0, offsets);
+    let mut r = Run::new(&w, EnvConfig::default(), ep);
+    let mut going = false;
+    let mut resumed = Vec::new();
+    for t in 0..2000 {
+        let d = r.q(Q::StopLineDistance) as f64;
+        going |= r.q(Q::LightState) == go_on && r.q(Q::Speed) < 0.1;
+        let (thr, brk) = if !going && d > 0.0 && d < 8.0 { (0.0, 1.0) } else { (cruise(&r, 6.0), 0.0) };
+        let end = r.step(0.0, thr, brk);
+        if r.q(Q::RedResume) == 1.0 {
+            resumed.push(t);
+        }
+        if end.is_some() {
+            break;
+        }
+    }
+    assert_eq!(r.env.done, Some(TerminationReason::Goal), "drove through the junction to the goal");
+    assert_eq!(r.env.red_violations, 0);
+    assert_eq!(r.env.red_encounters, 1);
+    resumed
+}
+
+#[test]
+fn crossing_on_green_after_a_red_is_a_resumption_and_on_yellow_is_not() {
+    assert_eq!(resume_run(1.0).len(), 1, "stopped at red, went on green");
+    // Waiting through green and going on yellow crosses on yellow: no resumption.
+    assert_eq!(resume_run(2.0).len(), 0, "stopped at red, went on yellow");
+}
+
 #[test]
 fn goal_is_reached_within_three_metres() {
     let w = world(test_maps::straight_road(200.0, 1), vec![]);
