@@ -60,6 +60,9 @@ class Ppo:
     #: What the policy acts on (:data:`ACTION_SPACE_NAMES`,
     #: :mod:`coral.envs.actions`); the paper's three actions before the key.
     action_space: str = "steer_throttle_brake"
+    #: VecNormalize's clip of the normalized reward (SB3's default 10;
+    #: ``inf``: no clip).
+    clip_reward: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -352,6 +355,8 @@ def _validate(c: Config, src: str) -> None:
         raise bad("ppo.log_std_init", c.ppo.log_std_init, "must be finite")
     if c.policy.activation not in ACTIVATIONS:
         raise bad("policy.activation", c.policy.activation, f"one of {sorted(ACTIVATIONS)}")
+    if not c.ppo.clip_reward > 0:
+        raise bad("ppo.clip_reward", c.ppo.clip_reward, "must be > 0 (inf: no clip)")
     if c.ppo.action_dist not in ACTION_DISTS:
         raise bad("ppo.action_dist", c.ppo.action_dist, f"one of {', '.join(ACTION_DISTS)}")
     if c.ppo.action_space not in ACTION_SPACE_NAMES:

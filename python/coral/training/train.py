@@ -236,7 +236,7 @@ def train(run: RunSpec) -> Path:
         env: Any = norm
     elif cfg.ppo.normalize_obs or cfg.ppo.normalize_reward:
         norm = VecNormalize(monitored, norm_obs=cfg.ppo.normalize_obs, norm_reward=cfg.ppo.normalize_reward,
-                            gamma=cfg.ppo.gamma)
+                            gamma=cfg.ppo.gamma, clip_reward=cfg.ppo.clip_reward)
         env = norm
     else:
         norm, env = None, monitored

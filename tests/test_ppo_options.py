@@ -1,7 +1,8 @@
-"""The policy's action distributions (ppo.action_dist) and action spaces
-(ppo.action_space): densities against closed forms and torch.distributions,
-samples inside the box, the deterministic action, the steer/accel mapping,
-and train -> save -> load -> eval with each."""
+"""The PPO options beyond the paper's (issue 18): the policy's action
+distributions (ppo.action_dist) and action spaces (ppo.action_space):
+densities against closed forms and torch.distributions, samples inside the
+box, the deterministic action, the steer/accel mapping, and train -> save
+-> load -> eval with each; the reward normalizer's clip (ppo.clip_reward)."""
 
 from __future__ import annotations
 
@@ -146,3 +147,14 @@ def test_train_save_load_and_eval_with_each_distribution(tmp_path: Path, dist: s
                  "--envs", "2", "--out", str(out), "--quiet"]) == 0
     results = (out / "compact" / "results.jsonl").read_text().splitlines()
     assert len(results) == 2
+
+
+def test_clip_reward_reaches_the_normalizer(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    train(RunSpec(config=load_config(overrides={**TINY, "ppo.clip_reward": 3.5}), map="compact", out=run, seed=0,
+                  total_steps=512, progress=False))
+    p = load_policy(run)
+    assert p.norm is not None and p.norm.clip_reward == 3.5
+    assert load_config().ppo.clip_reward == 10.0, "the paper config keeps SB3's default"
+    with pytest.raises(ConfigError, match="ppo.clip_reward = 0.0: must be > 0"):
+        load_config(overrides={"ppo.clip_reward": 0.0})
