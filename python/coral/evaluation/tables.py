@@ -136,7 +136,8 @@ def format_number(v: float | None, decimals: int | None) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return DASH
     if decimals is None:
-        return str(v)
+        # Counts as they are; a mean over seeds, or its interval, with one decimal.
+        return f"{v:.1f}" if isinstance(v, float) and not v.is_integer() else str(v)
     return f"{v:.{decimals}f}"
 
 
