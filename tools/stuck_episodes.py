@@ -1,0 +1,115 @@
+"""Where and why a policy's evaluation episodes end *stuck*: replays the
+stuck episodes of a ``coral eval`` directory with the model and reports,
+for each, where the car came to rest for good (the last time its speed fell
+below 0.3 m/s): the light ahead and the distance to its stop line, whether
+it stands in a junction, its lateral offset and heading error, the route
+left, the nearest LiDAR return, and the mean throttle and brake while it
+stood.
+
+    .venv/bin/python tools/stuck_episodes.py --model RUN --eval EVAL_DIR [--map-label Town05] [--n 20]
+
+EVAL_DIR is what ``coral eval --out`` wrote (``<map>/results.jsonl`` and
+``<map>/episodes.jsonl``); the map is the one recorded in its eval.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from coral import BatchEnv
+from coral.evaluation.protocol import eval_config, load_episode_list
+from coral.evaluation.runs import map_label
+from coral.sim.layout import ObservationLayout
+from coral.sim.maps import load_world
+from coral.sim.quantities import QUANTITY
+from coral.systems.models import load_policy
+
+REST_MPS = 0.3
+LIGHTS = {0: "none", 1: "green", 2: "yellow", 3: "red"}
+
+
+def _map_spec(eval_dir: Path, label: str) -> str:
+    for spec in json.loads((eval_dir / "eval.json").read_text()).get("maps", []):
+        if map_label(str(spec)) == label:
+            return str(spec)
+    raise SystemExit(f"{eval_dir / 'eval.json'}: no map labelled {label!r} (pass --map-spec)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", required=True, help="run directory (its final/) or a directory holding model.zip")
+    ap.add_argument("--eval", required=True, help="coral eval output directory")
+    ap.add_argument("--map-label", default=None, help="map subdirectory of the eval (default: the only one)")
+    ap.add_argument("--map-spec", default=None, help="the map itself (default: from eval.json)")
+    ap.add_argument("--n", type=int, default=20, help="stuck episodes to replay at most (default 20)")
+    args = ap.parse_args()
+
+    ev = Path(args.eval)
+    label = args.map_label or next(p.name for p in sorted(ev.iterdir()) if (p / "results.jsonl").is_file())
+    rows = [json.loads(x) for x in (ev / label / "results.jsonl").read_text().splitlines()]
+    stuck = sorted((r for r in rows if r["reason"] == "stuck"), key=lambda r: r["index"])[: args.n]
+    if not stuck:
+        print(f"{ev / label}: no stuck episodes in {len(rows)}")
+        return
+    episodes = load_episode_list(ev / label / "episodes.jsonl")
+    eps = [episodes[r["index"]] for r in stuck]
+    policy = load_policy(args.model)
+    world = load_world(args.map_spec or _map_spec(ev, label))
+    n = len(eps)
+    cfg = eval_config(None, policy.env_config)
+    env = BatchEnv(world, n, json.dumps(cfg), seed=0, threads=1, episodes=eps)
+    lidar = ObservationLayout.for_bins(policy.lidar_bins or 0).streams.get("lidar")
+    names = ("speed", "light_state", "stop_line_distance", "in_junction", "lateral_deviation", "heading_error",
+             "route_remaining", "in_stop_zone")
+    col = {k: QUANTITY[k] for k in names}
+    live = np.ones(n, dtype=bool)
+    rest: list[dict[str, float] | None] = [None] * n
+    acts: list[list[tuple[float, float]]] = [[] for _ in range(n)]
+    for _ in range(int(cfg.get("max_steps", 5000)) + 1):
+        obs = policy.observer(env) if policy.observer is not None else env.obs()
+        act = np.ascontiguousarray(policy(obs), dtype=np.float32)
+        env.step(act)
+        q = env.quantities()
+        o = env.obs()
+        for i in map(int, np.flatnonzero(live)):
+            v = float(q[i, col["speed"]])
+            if v >= REST_MPS:
+                rest[i] = None
+                acts[i] = []
+            elif rest[i] is None:
+                rest[i] = {k: float(q[i, c]) for k, c in col.items()}
+                if lidar is not None and lidar.stop > lidar.start:
+                    rest[i]["lidar_min"] = float(o[i, lidar].min())
+            if rest[i] is not None:
+                acts[i].append((float(np.clip(act[i, 1], 0, 1)), float(np.clip(act[i, 2], 0, 1))))
+        live &= env.done() == 0
+        if not live.any():
+            break
+    print(f"{n} stuck episodes of {len(rows)} ({ev / label}), where the car came to rest for good:\n")
+    print("| episode | light | stop line (m) | junction | e_lat (m) | heading (rad) | route left (m) | LiDAR min | "
+          "throttle | brake |")
+    print("|---:|:---|---:|:---|---:|---:|---:|---:|---:|---:|")
+    kinds: Counter[str] = Counter()
+    for r, s, a in zip(stuck, rest, acts):
+        if s is None:
+            print(f"| {r['index']} | (did not come to rest in the replay) |||||||||")
+            continue
+        light = LIGHTS.get(int(s["light_state"]), "?")
+        at_light = light in ("red", "yellow") and 0 <= s["stop_line_distance"] < 25
+        kinds["at a red/yellow light" if at_light else "in a junction" if s["in_junction"] > 0.5 else "on a road"] += 1
+        thr = statistics.fmean(x for x, _ in a) if a else float("nan")
+        brk = statistics.fmean(y for _, y in a) if a else float("nan")
+        print(f"| {r['index']} | {light} | {s['stop_line_distance']:.1f} | {'yes' if s['in_junction'] > 0.5 else 'no'} "
+              f"| {s['lateral_deviation']:.2f} | {s['heading_error']:.2f} | {s['route_remaining']:.0f} | "
+              f"{s.get('lidar_min', float('nan')):.3f} | {thr:.2f} | {brk:.2f} |")
+    print("\n" + ", ".join(f"{k}: {v}" for k, v in kinds.most_common()))
+
+
+if __name__ == "__main__":
+    main()
