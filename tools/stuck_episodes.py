@@ -83,9 +83,10 @@ def main() -> None:
                 rest[i] = None
                 acts[i] = []
             elif rest[i] is None:
-                rest[i] = {k: float(q[i, c]) for k, c in col.items()}
+                at = {k: float(q[i, c]) for k, c in col.items()}
                 if lidar is not None and lidar.stop > lidar.start:
-                    rest[i]["lidar_min"] = float(o[i, lidar].min())
+                    at["lidar_min"] = float(o[i, lidar].min())
+                rest[i] = at
             if rest[i] is not None:
                 acts[i].append((float(np.clip(act[i, 1], 0, 1)), float(np.clip(act[i, 2], 0, 1))))
         live &= env.done() == 0
