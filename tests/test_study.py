@@ -79,6 +79,13 @@ def test_bad_study_file_names_the_file_and_field(tmp_path: Path, change: tuple[s
 
 
 @needs_maps
+@needs_maps
+@pytest.mark.parametrize("name", sorted(p.name for p in STUDY_DIR.glob("*.toml")))
+def test_every_shipped_study_file_loads_and_expands(name: str) -> None:
+    jobs = expand(load_study(STUDY_DIR / name))
+    assert jobs and all(j.kind in DONE_FILES for j in jobs)
+
+
 def test_paper_study_expands_into_the_papers_jobs() -> None:
     s = load_study(STUDY_DIR / "paper.toml")
     jobs = expand(s)
