@@ -158,3 +158,109 @@ def test_clip_reward_reaches_the_normalizer(tmp_path: Path) -> None:
     assert load_config().ppo.clip_reward == 10.0, "the paper config keeps SB3's default"
     with pytest.raises(ConfigError, match="ppo.clip_reward = 0.0: must be > 0"):
         load_config(overrides={"ppo.clip_reward": 0.0})
+
+
+# -- the exploration prior (ppo.exploration_prior) --------------------------------------------------
+
+
+def test_prior_kl_is_the_closed_form_on_a_hand_built_batch() -> None:
+    from stable_baselines3.common.distributions import DiagGaussianDistribution
+
+    from coral.training.exploration import BRAKE, GAUSSIAN_STD, GO, TARGETS, prior_kl
+
+    mean = torch.tensor([[0.1, 0.4, 0.2], [0.0, 0.9, -0.5]])
+    log_std = torch.log(torch.tensor([0.5, 0.8, 0.6]))
+    d = DiagGaussianDistribution(3).proba_distribution(mean, log_std)
+    space = get_action_space("steer_throttle_brake")
+    kl = prior_kl(d, torch.tensor([BRAKE, GO]), space)
+
+    def kl_normal(mq: float, sq: float, mp: float, sp: float) -> float:
+        return math.log(sp / sq) + (sq ** 2 + (mq - mp) ** 2) / (2 * sp ** 2) - 0.5
+
+    t = TARGETS["steer_throttle_brake"]
+    want = [sum(kl_normal(t[code][k], GAUSSIAN_STD, float(mean[i, k]), float(log_std[k].exp())) for k in (1, 2))
+            for i, code in enumerate((BRAKE, GO))]
+    np.testing.assert_allclose(kl.numpy(), want, rtol=1e-5)
+    # steering is not part of it
+    shifted = DiagGaussianDistribution(3).proba_distribution(mean + torch.tensor([5.0, 0.0, 0.0]), log_std)
+    np.testing.assert_allclose(prior_kl(shifted, torch.tensor([BRAKE, GO]), space).numpy(), kl.numpy(), rtol=1e-6)
+
+
+@pytest.mark.parametrize("dist,space", [("gaussian", "steer_throttle_brake"), ("beta", "steer_accel"),
+                                        ("squashed_gaussian", "steer_accel")])
+def test_the_auxiliary_phase_pulls_the_policy_toward_the_suggestion(dist: str, space: str) -> None:
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from coral.training.exploration import BRAKE, ExplorationPrior, prior_kl
+
+    s = get_action_space(space)
+    obs_space = gym.spaces.Box(-10.0, 10.0, (7,), dtype=np.float32)
+    torch.manual_seed(0)
+    np.random.seed(0)
+    policy = (ActorCriticPolicy(obs_space, s.space(), lambda _: 1e-2, net_arch=[16]) if dist == "gaussian" else
+              CoralPolicy(obs_space, s.space(), lambda _: 1e-2, net_arch=[16], action_dist=dist))
+    prior = ExplorationPrior(1.0, 10, s, epochs=4, batch_size=16, max_grad_norm=0.5)
+    prior.model = type("M", (), {"policy": policy, "logger": type("L", (), {"record": lambda *a: None})()})()
+    obs = np.random.default_rng(1).normal(0, 1, (64, 7)).astype(np.float32)
+    codes = torch.full((64,), BRAKE)
+    with torch.no_grad():
+        before = float(prior_kl(policy.get_distribution(torch.as_tensor(obs)), codes, s).mean())
+    for _ in range(10):
+        prior.update(obs, codes.numpy())
+    with torch.no_grad():
+        after = float(prior_kl(policy.get_distribution(torch.as_tensor(obs)), codes, s).mean())
+        brake_dim = 2 if space == "steer_throttle_brake" else 1
+        sign = 1.0 if space == "steer_throttle_brake" else -1.0
+        det = policy.predict(obs, deterministic=True)[0][:, brake_dim]
+    assert after < 0.5 * before, (before, after)
+    assert float(np.mean(sign * det)) > 0.3, "the deterministic action now brakes"
+
+
+def test_marks_cover_the_last_seconds_of_a_bad_episode_only() -> None:
+    from coral.training.exploration import BRAKE, GO, ExplorationPrior
+
+    class Buf:
+        buffer_size, n_envs, pos = 40, 2, 0
+        observations = np.arange(40 * 2 * 3, dtype=np.float32).reshape(40, 2, 3)
+
+    prior = ExplorationPrior(1.0, 10, get_action_space("steer_throttle_brake"), 1, 8, 0.5)
+    buf = Buf()
+    prior.model = type("M", (), {"rollout_buffer": buf, "logger": type("L", (), {"record": lambda *a: None})()})()
+    prior._on_rollout_start()
+    ends = {(5, 0): "goal", (12, 0): "collision", (30, 1): "stuck", (35, 0): "timeout"}
+    for t in range(40):
+        buf.pos = t
+        infos = [{}, {}]
+        for (te, i), reason in ends.items():
+            if te == t:
+                infos[i] = {"episode_summary": {"reason": reason}}
+        prior.locals = {"infos": infos}
+        prior._on_step()
+    assert prior.marks is not None
+    # env 0: the collision at step 12 marks steps 6-12 (its episode began at 6, after the goal at 5)
+    assert list(np.flatnonzero(prior.marks[:, 0] == BRAKE)) == list(range(6, 13))
+    # env 1: stuck at 30 marks the last 10 steps, 21-30
+    assert list(np.flatnonzero(prior.marks[:, 1] == GO)) == list(range(21, 31))
+    assert prior.fired == {"collision": 1, "red_light": 0, "off_route": 0, "stuck": 1}
+    prior._on_rollout_end()
+    assert prior.pending is not None
+    obs, codes = prior.pending
+    assert len(obs) == 17 and sorted(set(codes.tolist())) == [BRAKE, GO]
+    np.testing.assert_array_equal(obs[0], buf.observations[6, 0])
+
+
+def test_train_with_the_prior_reports_what_fired(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    # Stage-4 routes and tolerances from the start, so that an untrained car gets stuck or strays
+    keys = {**TINY, "train.episode_step_limit": 300, "curriculum.distance_schedule": False,
+            "ppo.exploration_prior": 0.5, "ppo.exploration_prior_s": 1.0}
+    train(RunSpec(config=load_config(overrides=keys), map="compact", out=run, seed=0, total_steps=4096,
+                  progress=False))
+    rep = json.loads((run / "exploration_prior.json").read_text())
+    assert rep["window_steps"] == 20
+    assert set(rep["episodes_fired"]) == {"collision", "red_light", "off_route", "stuck"}
+    fired, marked = sum(rep["episodes_fired"].values()), sum(rep["steps_marked"].values())
+    assert fired >= 1 and rep["updates"] >= 1, rep
+    assert marked <= 20 * fired
+    with pytest.raises(ConfigError, match="ppo.exploration_prior = -1.0"):
+        load_config(overrides={"ppo.exploration_prior": -1.0})

@@ -63,6 +63,10 @@ class Ppo:
     #: VecNormalize's clip of the normalized reward (SB3's default 10;
     #: ``inf``: no clip).
     clip_reward: float = 10.0
+    #: Weight of the exploration prior (:mod:`coral.training.exploration`;
+    #: 0: off, the paper) and the seconds before a bad episode end it covers.
+    exploration_prior: float = 0.0
+    exploration_prior_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -355,6 +359,10 @@ def _validate(c: Config, src: str) -> None:
         raise bad("ppo.log_std_init", c.ppo.log_std_init, "must be finite")
     if c.policy.activation not in ACTIVATIONS:
         raise bad("policy.activation", c.policy.activation, f"one of {sorted(ACTIVATIONS)}")
+    if not (math.isfinite(c.ppo.exploration_prior) and c.ppo.exploration_prior >= 0):
+        raise bad("ppo.exploration_prior", c.ppo.exploration_prior, "must be >= 0 (0 = off)")
+    if not (math.isfinite(c.ppo.exploration_prior_s) and c.ppo.exploration_prior_s > 0):
+        raise bad("ppo.exploration_prior_s", c.ppo.exploration_prior_s, "must be > 0 (seconds)")
     if not c.ppo.clip_reward > 0:
         raise bad("ppo.clip_reward", c.ppo.clip_reward, "must be > 0 (inf: no clip)")
     if c.ppo.action_dist not in ACTION_DISTS:

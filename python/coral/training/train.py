@@ -30,7 +30,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 from coral.common import atomic
-from coral._sim import ConfigError
+from coral._sim import ConfigError, default_config
 from coral.common.provenance import provenance, world_hash
 from coral.config import Config, as_dict, config_from_dict, load_config
 from coral.training.curriculum import Curriculum
@@ -279,7 +279,17 @@ def train(run: RunSpec) -> Path:
         if Path(cfg.source).is_file():
             shutil.copyfile(cfg.source, out / "config.toml")
         atomic.write_text(out / "config.json", json.dumps(as_dict(cfg), indent=2) + "\n")
-    cb = CoralCallback(run, system, cur, reward, vec, norm, world, observer)
+    cb: Any = CoralCallback(run, system, cur, reward, vec, norm, world, observer)
+    if cfg.ppo.exploration_prior > 0:
+        from stable_baselines3.common.callbacks import CallbackList
+
+        from coral.training.exploration import ExplorationPrior
+
+        dt = float(cfg.vehicle.env().get("dt_s", json.loads(default_config())["vehicle"]["dt_s"]))
+        # First in the list: its phase runs before the checkpoint written at the same rollout start.
+        cb = CallbackList([ExplorationPrior(cfg.ppo.exploration_prior, max(1, round(cfg.ppo.exploration_prior_s / dt)),
+                                            get_action_space(cfg.ppo.action_space), cfg.ppo.n_epochs,
+                                            cfg.ppo.batch_size, cfg.ppo.max_grad_norm, out), cb])
     model.learn(total_timesteps=total - model.num_timesteps, callback=cb, reset_num_timesteps=False,
                 tb_log_name="ppo")
     return out / "final"
