@@ -680,7 +680,19 @@ mod tests {
     /// Runs `steps` autopilot steps and returns every observation, quantity
     /// and done flag written.
     fn trace(threads: usize, seed: u64, steps: usize) -> (Vec<f32>, Vec<f32>, Vec<u8>) {
-        let mut b = BatchEnv::new(grid_world(), cfg(), 13, threads, EpisodeSource::Sampled { base_seed: seed }).unwrap();
+        trace_with(cfg(), threads, seed, steps)
+    }
+
+    fn traffic_cfg() -> EnvConfig {
+        let mut c = cfg();
+        c.stage.d_min_m = 70.0;
+        c.stage.d_max_m = 100.0;
+        c.traffic.vehicles_per_km = 12.0;
+        c
+    }
+
+    fn trace_with(c: EnvConfig, threads: usize, seed: u64, steps: usize) -> (Vec<f32>, Vec<f32>, Vec<u8>) {
+        let mut b = BatchEnv::new(grid_world(), c, 13, threads, EpisodeSource::Sampled { base_seed: seed }).unwrap();
         b.reset(None).unwrap();
         let mut acts = vec![0.0; 3 * b.n_envs()];
         let (mut o, mut q, mut d) = (Vec::new(), Vec::new(), Vec::new());
@@ -705,6 +717,63 @@ mod tests {
         assert_eq!(a, c);
         let other = trace(2, 6, 50);
         assert_ne!(a.0[..other.0.len()], other.0[..]);
+    }
+
+    #[test]
+    fn traffic_is_bit_identical_for_any_thread_count() {
+        let a = trace_with(traffic_cfg(), 1, 5, 400);
+        let b = trace_with(traffic_cfg(), 2, 5, 400);
+        let c = trace_with(traffic_cfg(), 0, 5, 400);
+        let q = crate::quantities::Q::AgentAheadDistance as usize;
+        assert!(a.1.chunks(N_QUANTITIES).any(|r| r[q] >= 0.0), "NPCs were met on the routes");
+        assert_eq!(a, b);
+        assert_eq!(a, c);
+        // And traffic changes what the ego sees.
+        assert_ne!(a.0, trace(1, 5, 400).0);
+    }
+
+    #[test]
+    fn restore_replays_an_episode_with_traffic_to_the_exact_state() {
+        let mut a = BatchEnv::new(grid_world(), traffic_cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
+        a.reset(None).unwrap();
+        let mut acts = vec![0.0f32; 9];
+        let mut recorded: Vec<f32> = Vec::new();
+        let mut started = a.started(1);
+        let mut episode = a.env(1).episode().unwrap().clone();
+        for _ in 0..300 {
+            a.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+            a.step(&acts).unwrap();
+            if a.done()[1] != RUNNING {
+                recorded.clear();
+                started = a.started(1);
+                episode = a.env(1).episode().unwrap().clone();
+            } else {
+                recorded.extend_from_slice(&acts[3..6]);
+            }
+        }
+        assert!(!recorded.is_empty());
+        // The spec goes through JSON, as a checkpoint stores it.
+        let episode = EpisodeSpec::from_json(&episode.to_json()).unwrap();
+        let mut b = BatchEnv::new(grid_world(), traffic_cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
+        b.reset(None).unwrap();
+        b.restore(1, started, episode, &recorded, &[]).unwrap();
+        let dim = a.obs_dim();
+        let poses = |x: &BatchEnv| -> Vec<(u64, u64)> {
+            x.env(1).traffic().bodies().iter().map(|b| (b.center.x.to_bits(), b.center.y.to_bits())).collect()
+        };
+        assert_eq!(&a.obs()[dim..2 * dim], &b.obs()[dim..2 * dim]);
+        assert_eq!(poses(&a), poses(&b));
+        assert!(!poses(&a).is_empty());
+        for _ in 0..400 {
+            a.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+            let mut step = [0.0f32; 9];
+            step[3..6].copy_from_slice(&acts[3..6]);
+            a.step(&step).unwrap();
+            b.step(&step).unwrap();
+            assert_eq!(&a.obs()[dim..2 * dim], &b.obs()[dim..2 * dim]);
+            assert_eq!(&a.quantities()[N_QUANTITIES..2 * N_QUANTITIES], &b.quantities()[N_QUANTITIES..2 * N_QUANTITIES]);
+            assert_eq!(poses(&a), poses(&b));
+        }
     }
 
     #[test]

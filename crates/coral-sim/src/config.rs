@@ -8,6 +8,7 @@ use crate::camera::CameraConfig;
 use crate::episode::SamplerConfig;
 use crate::error::{Result, SimError};
 use crate::lidar::LidarConfig;
+use crate::traffic::TrafficConfig;
 use crate::vehicle::VehicleParams;
 
 /// How episodes end: the paper's training criteria (stage tolerances) or its
@@ -75,6 +76,10 @@ pub struct StageParams {
     pub d_max_m: f64,
     pub tolerances: Tolerances,
     pub off_route: OffRouteParams,
+    /// Optional: NPC vehicles per km for this stage's episodes, overriding
+    /// `traffic.vehicles_per_km` (a traffic-density curriculum).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicles_per_km: Option<f64>,
 }
 
 impl Default for StageParams {
@@ -92,6 +97,7 @@ impl Default for StageParams {
                 patience_steps: 10,
                 immediate_lane_widths: 1.5,
             },
+            vehicles_per_km: None,
         }
     }
 }
@@ -134,6 +140,9 @@ impl StageParams {
         if !(o.immediate_lane_widths.is_finite() && o.immediate_lane_widths > 0.0) {
             return Err(SimError::config("stage.off_route.immediate_lane_widths", o.immediate_lane_widths, "must be > 0"));
         }
+        if let Some(v) = self.vehicles_per_km {
+            crate::traffic::check_density("stage.vehicles_per_km", v)?;
+        }
         Ok(())
     }
 }
@@ -175,6 +184,8 @@ pub struct EnvConfig {
     pub sampler: SamplerConfig,
     /// Semantic front camera (off by default).
     pub camera: CameraConfig,
+    /// Other vehicles (none by default: the paper's static world).
+    pub traffic: TrafficConfig,
 }
 
 impl Default for EnvConfig {
@@ -195,6 +206,7 @@ impl Default for EnvConfig {
             lidar: LidarConfig::default(),
             sampler: SamplerConfig::default(),
             camera: CameraConfig::default(),
+            traffic: TrafficConfig::default(),
         }
     }
 }
@@ -212,6 +224,7 @@ impl EnvConfig {
         self.vehicle.validate()?;
         self.lidar.validate()?;
         self.camera.validate()?;
+        self.traffic.validate()?;
         if self.max_steps == 0 {
             return Err(SimError::config("max_steps", 0, "must be >= 1"));
         }

@@ -58,12 +58,32 @@ pub struct EpisodeSpec {
     pub light_offsets_s: Vec<f64>,
     pub d_min_m: f64,
     pub d_max_m: f64,
+    /// Seed of the episode's traffic (NPC placement and route choices). The
+    /// sampler derives it from `seed`; a spec without one (written before
+    /// traffic existed) uses that same derivation, so it replays the same
+    /// traffic as a freshly sampled spec of its seed. Set it to vary the
+    /// traffic of one route.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub traffic_seed: Option<u64>,
+}
+
+/// Domain of the traffic seeds derived from episode seeds.
+pub const TRAFFIC_STREAMS: &str = "traffic";
+
+/// The traffic seed a spec of episode seed `seed` gets by default.
+pub fn default_traffic_seed(seed: u64) -> u64 {
+    crate::batch::derive_seed(seed, TRAFFIC_STREAMS, 0)
 }
 
 /// How far the route's ends may lie from the start and goal poses, metres.
 const ENDPOINT_TOL_M: f64 = 1e-3;
 
 impl EpisodeSpec {
+    /// The seed of this episode's traffic (see [`EpisodeSpec::traffic_seed`]).
+    pub fn traffic_seed(&self) -> u64 {
+        self.traffic_seed.unwrap_or_else(|| default_traffic_seed(self.seed))
+    }
+
     /// Compact JSON; floats are written so that [`EpisodeSpec::from_json`]
     /// reads back the identical values.
     pub fn to_json(&self) -> String {
@@ -393,6 +413,7 @@ impl<'m> EpisodeSampler<'m> {
                 light_offsets_s,
                 d_min_m,
                 d_max_m,
+                traffic_seed: Some(default_traffic_seed(seed)),
             });
         }
         Err(SimError::episode(format!(

@@ -6,7 +6,8 @@
 //! of obstacles ([`scene`]), route planning ([`route`]) and episode sampling
 //! ([`episode`]), a vehicle model ([`vehicle`]), a polar LiDAR histogram
 //! ([`lidar`]), a semantic front camera ([`camera`]), per-step events and
-//! termination, and batched stepping of many environments across threads.
+//! termination, other road users ([`traffic`]), and batched stepping of many
+//! environments across threads.
 //!
 //! Coordinates follow OpenDRIVE: x east, y north, headings counter-clockwise
 //! from +x in radians, distances in metres, time in seconds.
@@ -27,6 +28,7 @@ pub mod route;
 pub mod scene;
 pub mod termination;
 pub mod town;
+pub mod traffic;
 pub mod vehicle;
 pub mod world;
 pub mod xodr;

@@ -60,7 +60,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geom::Vec2;
-use crate::scene::{Scene, Seen};
+use crate::scene::{Geom, Scene, Seen};
+use crate::traffic::AgentBody;
 use crate::{Result, SimError};
 
 /// Largest accepted `n_bins`; far beyond any useful observation size, it only
@@ -213,6 +214,22 @@ impl Lidar {
     /// Errors if `out.len() != n_bins` or the pose is not finite. Does not
     /// allocate once the candidate buffer has grown to the scene's density.
     pub fn scan(&mut self, scene: &Scene, position: Vec2, yaw_rad: f64, out: &mut [f32]) -> Result<()> {
+        self.scan_with_agents(scene, &[], position, yaw_rad, out)
+    }
+
+    /// [`Lidar::scan`] with the bodies of dynamic agents (NPC vehicles as
+    /// oriented boxes) seen like obstacles: each is one more convex
+    /// candidate of the same exact sector minimum. Agents are few (tens), so
+    /// they skip the BVH: a bounding-circle test against the range culls
+    /// those out of reach.
+    pub fn scan_with_agents(
+        &mut self,
+        scene: &Scene,
+        agents: &[AgentBody],
+        position: Vec2,
+        yaw_rad: f64,
+        out: &mut [f32],
+    ) -> Result<()> {
         let n = self.config.n_bins;
         if out.len() != n {
             return Err(SimError::input(format!("lidar output has {} slots but n_bins = {n}", out.len())));
@@ -241,39 +258,34 @@ impl Lidar {
         self.candidates.clear();
         scene.query_aabb(lo, hi, &mut self.candidates);
 
-        let nb = self.boundary_world.len();
-        for &id in &self.candidates {
+        for k in 0..self.candidates.len() {
+            let id = self.candidates[k];
             if scene.height(id) < min_h {
                 continue;
             }
-            let seen = scene.geom(id).seen_from(sensor);
-            let Some((q, d)) = seen.nearest() else {
+            if !self.add(scene.geom(id).seen_from(sensor), c, s) {
                 // The sensor is inside (or on) this obstacle.
                 out.fill(0.0);
                 return Ok(());
-            };
-            if d >= range {
+            }
+        }
+        for a in agents {
+            if a.height_m < min_h {
                 continue;
             }
-            let bearing = (-s * q.x + c * q.y).atan2(c * q.x + s * q.y);
-            let u = (bearing + self.half_fov) / self.sub_width;
-            let walk = Walk { seen, dirs: &self.boundary_world, range, wrap: self.full_circle };
-            if self.full_circle || (0.0..=self.n_sub as f64).contains(&u) {
-                let k = (u.max(0.0) as usize).min(self.n_sub - 1);
-                if d < self.sub_min[k] {
-                    self.sub_min[k] = d;
-                }
-                walk.run(&mut self.ray_hits, k, false);
-                walk.run(&mut self.ray_hits, if k + 1 < nb { k + 1 } else { 0 }, true);
-            } else {
-                // Closest point outside the field of view: the obstacle can
-                // only reach into it across its two edges.
-                walk.run(&mut self.ray_hits, 0, true);
-                walk.run(&mut self.ray_hits, nb - 1, false);
+            let reach = range + a.half_length_m.hypot(a.half_width_m);
+            if (a.center - sensor).norm_squared() >= reach * reach {
+                continue;
+            }
+            let g = Geom::Rect { c: a.center, u: a.dir, hl: a.half_length_m, hw: a.half_width_m };
+            if !self.add(g.seen_from(sensor), c, s) {
+                out.fill(0.0);
+                return Ok(());
             }
         }
 
         let inv_range = 1.0 / range;
+        let nb = self.boundary_world.len();
         let hits = &self.ray_hits;
         for (i, o) in out.iter_mut().enumerate() {
             let mut v = range;
@@ -285,6 +297,37 @@ impl Lidar {
             *o = (v * inv_range) as f32;
         }
         Ok(())
+    }
+
+    /// Folds one convex candidate seen from the sensor (heading `(c, s)`)
+    /// into the scratch minima; false when the sensor is inside it.
+    #[inline]
+    fn add(&mut self, seen: Seen<'_>, c: f64, s: f64) -> bool {
+        let range = self.config.range_m;
+        let Some((q, d)) = seen.nearest() else {
+            return false;
+        };
+        if d >= range {
+            return true;
+        }
+        let nb = self.boundary_world.len();
+        let bearing = (-s * q.x + c * q.y).atan2(c * q.x + s * q.y);
+        let u = (bearing + self.half_fov) / self.sub_width;
+        let walk = Walk { seen, dirs: &self.boundary_world, range, wrap: self.full_circle };
+        if self.full_circle || (0.0..=self.n_sub as f64).contains(&u) {
+            let k = (u.max(0.0) as usize).min(self.n_sub - 1);
+            if d < self.sub_min[k] {
+                self.sub_min[k] = d;
+            }
+            walk.run(&mut self.ray_hits, k, false);
+            walk.run(&mut self.ray_hits, if k + 1 < nb { k + 1 } else { 0 }, true);
+        } else {
+            // Closest point outside the field of view: the obstacle can
+            // only reach into it across its two edges.
+            walk.run(&mut self.ray_hits, 0, true);
+            walk.run(&mut self.ray_hits, nb - 1, false);
+        }
+        true
     }
 
     /// Bounding box of the field of view's disc sector (radius = range) with
@@ -624,6 +667,99 @@ mod tests {
         // With min_height 0 the curb is seen (from inside).
         let mut l = Lidar::new(LidarConfig { min_height_m: 0.0, ..Default::default() }).unwrap();
         assert!(scan(&mut l, &s, Vec2::new(1.0, 0.0), 0.0).iter().all(|&v| v == 0.0));
+    }
+
+    fn npc(x: f64, y: f64, yaw: f64) -> AgentBody {
+        AgentBody {
+            kind: crate::traffic::AgentKind::Vehicle,
+            center: Vec2::new(x, y),
+            yaw_rad: yaw,
+            dir: Vec2::new(yaw.cos(), yaw.sin()),
+            half_length_m: 2.4,
+            half_width_m: 1.05,
+            height_m: crate::traffic::VEHICLE_HEIGHT_M,
+            speed_mps: 0.0,
+        }
+    }
+
+    fn as_obstacle(a: &AgentBody) -> Obstacle {
+        Obstacle {
+            shape: ObstacleShape::Box {
+                center: [a.center.x, a.center.y],
+                half_length_m: a.half_length_m,
+                half_width_m: a.half_width_m,
+                yaw_rad: a.yaw_rad,
+            },
+            height_m: a.height_m,
+            class: ObstacleClass::ParkedVehicle,
+        }
+    }
+
+    #[test]
+    fn npc_between_two_ray_angles_is_seen() {
+        // 16 bins of 11.25 degrees: a car seen head-on at 28 m (2.1 m wide,
+        // 4.3 degrees) a quarter sector from sector 10's right boundary,
+        // where neither the boundary rays nor the centre ray pass.
+        let n = 16;
+        let a = boundary_angle(n, 10.25);
+        let c = polar(28.0 + 2.4, a);
+        let car = npc(c.x, c.y, a);
+        for j in [10.0, 10.5, 11.0] {
+            let d = polar(1.0, boundary_angle(n, j));
+            let scene = Scene::new(vec![as_obstacle(&car)]).unwrap();
+            assert_eq!(scene.cast_ray(Vec2::zeros(), d, R, 0.0), None, "ray {j} should miss");
+        }
+        let mut l = lidar(n);
+        let mut out = vec![0.0f32; n];
+        l.scan_with_agents(&Scene::empty(), &[car], Vec2::zeros(), 0.0, &mut out).unwrap();
+        // The nearest point is the middle of the rear bumper, 28 m away.
+        assert_only(&out, &[(10, 28.0 / R)]);
+        // Out of range, or too low for the sensor's height filter: unseen.
+        let far = npc(polar(31.0 + 2.4, a).x, polar(31.0 + 2.4, a).y, a);
+        l.scan_with_agents(&Scene::empty(), &[far], Vec2::zeros(), 0.0, &mut out).unwrap();
+        assert_only(&out, &[]);
+        let low = AgentBody { height_m: 0.2, ..car };
+        l.scan_with_agents(&Scene::empty(), &[low], Vec2::zeros(), 0.0, &mut out).unwrap();
+        assert_only(&out, &[]);
+    }
+
+    #[test]
+    fn agents_scan_like_the_same_boxes_in_the_scene_and_below_dense_rays() {
+        // Random static scenes with random NPC boxes: scanning the boxes as
+        // agents gives exactly what scanning them as scene obstacles gives,
+        // and agrees with a dense-ray reference like the static scan.
+        let mut rng = TestRng::new(77);
+        let mut non_trivial = 0;
+        for seed in 1..6u64 {
+            let statics = random_scene(seed, 30, 35.0);
+            let agents: Vec<AgentBody> = (0..20)
+                .map(|_| npc(rng.range(-30.0, 30.0), rng.range(-30.0, 30.0), rng.range(-3.2, 3.2)))
+                .collect();
+            let mut merged = statics.clone();
+            merged.extend(agents.iter().map(as_obstacle));
+            let (scene, both) = (Scene::new(statics).unwrap(), Scene::new(merged).unwrap());
+            let cfg = LidarConfig::default();
+            let mut l = Lidar::new(cfg).unwrap();
+            for _ in 0..6 {
+                let (pos, yaw) = loop {
+                    let p = Vec2::new(rng.range(-30.0, 30.0), rng.range(-30.0, 30.0));
+                    if both.distance_to(p, 0.5, cfg.min_height_m).is_none() {
+                        break (p, rng.range(-3.2, 3.2));
+                    }
+                };
+                let mut with_agents = vec![0.0f32; 64];
+                l.scan_with_agents(&scene, &agents, pos, yaw, &mut with_agents).unwrap();
+                let as_scene = scan(&mut l, &both, pos, yaw);
+                assert_eq!(with_agents, as_scene, "seed {seed} at {pos:?}");
+                let dense = dense_reference(&both, &cfg, pos, yaw, 20_000 / 64);
+                for (i, (&e, &d)) in with_agents.iter().zip(&dense).enumerate() {
+                    assert!((e as f64) <= d + 1e-6, "bin {i}: exact {e} > dense {d}");
+                    assert!(d - (e as f64) < 0.02, "bin {i}: exact {e} vs dense {d}");
+                    non_trivial += (e < 1.0) as usize;
+                }
+            }
+        }
+        assert!(non_trivial > 300, "{non_trivial} bins saw something");
     }
 
     /// Dense-ray reference: `rays_per_bin` rays per sector including both

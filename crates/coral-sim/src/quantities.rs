@@ -85,6 +85,19 @@ pub enum Q {
     /// Vehicle heading minus that lane's direction at the vehicle, rad, in
     /// (-pi, pi] (about pi on an oncoming lane).
     LaneHeadingError,
+    /// What the footprint touched on a collision step: 0 nothing, 1 a static
+    /// obstacle, 2 a vehicle (3 will be a pedestrian).
+    CollisionKind,
+    /// Bumper-to-bumper route distance to the nearest agent ahead on the
+    /// ego's route (an agent whose centre is on a lane the route runs
+    /// along, ahead of the ego's centre), m; -1 when there is none.
+    AgentAheadDistance,
+    /// Ego speed minus that agent's speed along the route, m/s (positive:
+    /// closing in); 0 when there is none.
+    AgentClosingSpeed,
+    /// `AgentAheadDistance / AgentClosingSpeed` while closing in, s (0 when
+    /// the bodies touch); -1 when not closing or no agent is ahead.
+    TimeToCollision,
     /// Steps taken in the current episode (after this step).
     EpisodeStep,
 }
@@ -130,6 +143,10 @@ pub const NAMES: [&str; N_QUANTITIES] = [
     "goal_reached",
     "lane_offset",
     "lane_heading_error",
+    "collision_kind",
+    "agent_ahead_distance",
+    "agent_closing_speed",
+    "time_to_collision",
     "episode_step",
 ];
 
@@ -144,6 +161,8 @@ mod tests {
         assert_eq!(NAMES[Q::RedViolation as usize], "red_violation");
         assert_eq!(NAMES[Q::LaneOffset as usize], "lane_offset");
         assert_eq!(NAMES[Q::LaneHeadingError as usize], "lane_heading_error");
+        assert_eq!(NAMES[Q::CollisionKind as usize], "collision_kind");
+        assert_eq!(NAMES[Q::TimeToCollision as usize], "time_to_collision");
         assert_eq!(NAMES[Q::EpisodeStep as usize], "episode_step");
         let mut sorted = NAMES.to_vec();
         sorted.sort();

@@ -1,7 +1,7 @@
 //! A world: the road map plus the static scene on it, shared read-only by
 //! every environment of a batch.
 
-use std::sync::OnceLock;
+use std::sync::{Arc, Mutex, OnceLock};
 
 use crate::camera::raster::GroundRaster;
 use crate::error::{Result, SimError};
@@ -9,6 +9,7 @@ use crate::map::{Map, MapSpec, Surface};
 use crate::scene::{Obstacle, ObstacleClass, ObstacleShape, Scene};
 use crate::geom::Vec2;
 use crate::route::{PlannerTables, RoutePlanner};
+use crate::traffic::TrafficTables;
 
 #[derive(Debug)]
 pub struct World {
@@ -19,6 +20,9 @@ pub struct World {
     /// The camera's semantic ground raster, built on first use: worlds that
     /// no camera looks at pay nothing for it.
     ground_raster: OnceLock<GroundRaster>,
+    /// Traffic tables (conflict zones, spawn lanes) per body size (half
+    /// length and width, as f64 bits), built on first use like the raster.
+    traffic_tables: Mutex<Vec<((u64, u64), Arc<TrafficTables>)>>,
 }
 
 impl World {
@@ -39,7 +43,7 @@ impl World {
         }
         let scene = Scene::new(obstacles)?;
         let planner_tables = PlannerTables::new(&map);
-        Ok(World { map, scene, planner_tables, ground_raster: OnceLock::new() })
+        Ok(World { map, scene, planner_tables, ground_raster: OnceLock::new(), traffic_tables: Mutex::new(Vec::new()) })
     }
 
     /// A route planner over this world's map.
@@ -51,6 +55,20 @@ impl World {
     /// built on the first call; concurrent first calls wait for one build.
     pub fn ground_raster(&self) -> &GroundRaster {
         self.ground_raster.get_or_init(|| GroundRaster::build(&self.map))
+    }
+
+    /// The traffic tables of the map for NPC bodies of the given half
+    /// extents (m), built on the first call for that size; concurrent first
+    /// calls wait for one build.
+    pub fn traffic_tables(&self, half_length_m: f64, half_width_m: f64) -> Arc<TrafficTables> {
+        let key = (half_length_m.to_bits(), half_width_m.to_bits());
+        let mut cache = self.traffic_tables.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((_, t)) = cache.iter().find(|(k, _)| *k == key) {
+            return t.clone();
+        }
+        let t = Arc::new(TrafficTables::build(&self.map, half_length_m, half_width_m));
+        cache.push((key, t.clone()));
+        t
     }
 
     /// An OpenDRIVE map (see [`crate::xodr`] for lights and scene synthesis).

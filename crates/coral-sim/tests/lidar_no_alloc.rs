@@ -4,6 +4,7 @@
 use coral_sim::geom::Vec2;
 use coral_sim::lidar::{Lidar, LidarConfig};
 use coral_sim::scene::{Obstacle, ObstacleClass, ObstacleShape, Scene};
+use coral_sim::traffic::{AgentBody, AgentKind};
 
 mod common;
 
@@ -44,4 +45,29 @@ fn scan_does_not_allocate() {
     let after = common::allocations();
     assert!(acc > 0.0);
     assert_eq!(after - before, 0, "scan allocated {} times in 1000 scans", after - before);
+
+    // With 30 NPC bodies around the sensor.
+    let agents: Vec<AgentBody> = (0..30)
+        .map(|k| {
+            let yaw = k as f64 * 0.7;
+            AgentBody {
+                kind: AgentKind::Vehicle,
+                center: Vec2::new((k % 6) as f64 * 8.0 - 20.0, (k / 6) as f64 * 6.0 - 12.0),
+                yaw_rad: yaw,
+                dir: Vec2::new(yaw.cos(), yaw.sin()),
+                half_length_m: 2.4,
+                half_width_m: 1.05,
+                height_m: 1.5,
+                speed_mps: 0.0,
+            }
+        })
+        .collect();
+    let before = common::allocations();
+    for k in 0..1000 {
+        let p = Vec2::new((k % 50) as f64 * 0.7 - 20.0, 2.5);
+        lidar.scan_with_agents(&scene, &agents, p, (k % 50) as f64 * 0.1, &mut out).unwrap();
+        acc += out.iter().sum::<f32>();
+    }
+    let after = common::allocations();
+    assert_eq!(after - before, 0, "scan with agents allocated {} times in 1000 scans", after - before);
 }

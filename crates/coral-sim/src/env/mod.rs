@@ -2,8 +2,9 @@
 //! its sensors, per-step events and termination.
 //!
 //! `step` is the hot path of everything: it allocates nothing, makes one
-//! lane-index query, one junction query, one collision query and one LiDAR
-//! scan, and writes its observation and quantity rows in place.
+//! lane-index query, one junction query, one collision query, steps the
+//! traffic ([`crate::traffic`]) and makes one LiDAR scan, and writes its
+//! observation and quantity rows in place.
 
 use std::sync::Arc;
 
@@ -18,6 +19,7 @@ use crate::lidar::Lidar;
 use crate::map::{LaneHit, LaneId, LaneType, LightState};
 use crate::quantities::{Q, N_QUANTITIES};
 use crate::termination::{self, Counters, Snapshot};
+use crate::traffic::{EgoRoute, EgoState, RouteRun, Traffic};
 use crate::vehicle::{Action, Vehicle};
 use crate::world::World;
 
@@ -29,6 +31,28 @@ struct RouteStop {
     light: u32,
 }
 
+/// What the ego hit when an episode ended in a collision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[repr(u8)]
+pub enum CollisionKind {
+    /// A static obstacle of the scene (building, pole, parked car...).
+    Static = 1,
+    /// An NPC vehicle.
+    Vehicle = 2,
+}
+
+impl CollisionKind {
+    pub const ALL: [CollisionKind; 2] = [CollisionKind::Static, CollisionKind::Vehicle];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            CollisionKind::Static => "static",
+            CollisionKind::Vehicle => "vehicle",
+        }
+    }
+}
+
 /// What an episode amounted to; reported once, when it ends.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeSummary {
@@ -37,6 +61,8 @@ pub struct EpisodeSummary {
     pub steps: u32,
     pub success: bool,
     pub collision: bool,
+    /// What was hit, when the episode ended in a collision.
+    pub collision_kind: Option<CollisionKind>,
     pub d0_m: f64,
     pub d_final_m: f64,
     /// 1 - d_final / d0, in [0, 1].
@@ -97,6 +123,11 @@ pub struct Env {
     red_violations: u32,
     sum_abs_lateral: f64,
     done: Option<TerminationReason>,
+    collision_kind: Option<CollisionKind>,
+    /// Other road users.
+    traffic: Traffic,
+    /// The route's lanes as runs of route distance (for the agent ahead).
+    route_runs: Vec<RouteRun>,
 }
 
 impl Env {
@@ -104,6 +135,7 @@ impl Env {
         cfg.validate()?;
         let vehicle = Vehicle::new(cfg.vehicle)?;
         let lidar = Lidar::new(cfg.lidar)?;
+        let traffic = Traffic::new(cfg.traffic, 0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m)?;
         Ok(Env {
             world,
             vehicle,
@@ -134,6 +166,9 @@ impl Env {
             red_violations: 0,
             sum_abs_lateral: 0.0,
             done: None,
+            collision_kind: None,
+            traffic,
+            route_runs: Vec::with_capacity(64),
         })
     }
 
@@ -151,6 +186,28 @@ impl Env {
 
     pub fn episode(&self) -> Option<&EpisodeSpec> {
         self.episode.as_ref()
+    }
+
+    /// The env's other road users.
+    pub fn traffic(&self) -> &Traffic {
+        &self.traffic
+    }
+
+    #[cfg(test)]
+    pub(crate) fn traffic_mut(&mut self) -> &mut Traffic {
+        &mut self.traffic
+    }
+
+    /// NPC vehicles this env's episodes get at the current stage: the
+    /// density (the stage's, else the config's) times the map's driving km.
+    pub fn vehicle_count(&self) -> usize {
+        let density = self.cfg.stage.vehicles_per_km.unwrap_or(self.cfg.traffic.vehicles_per_km);
+        if density <= 0.0 {
+            return 0;
+        }
+        let fp = self.vehicle.footprint();
+        let tables = self.world.traffic_tables(fp.half_length_m, fp.half_width_m);
+        (density * tables.spawn.driving_km).round() as usize
     }
 
     /// Dimension of the observation row.
@@ -215,6 +272,23 @@ impl Env {
         self.red_violations = 0;
         self.sum_abs_lateral = 0.0;
         self.done = None;
+        self.collision_kind = None;
+        crate::traffic::route_runs(&episode.route, &mut self.route_runs);
+        let n_vehicles = self.vehicle_count();
+        let fp = self.vehicle.footprint();
+        let tables = (n_vehicles > 0).then(|| self.world.traffic_tables(fp.half_length_m, fp.half_width_m));
+        self.hits.clear();
+        map.lanes_at(&st.position, &mut self.hits);
+        let ego = EgoState {
+            center: fp.center,
+            yaw_rad: fp.yaw_rad,
+            half_length_m: fp.half_length_m,
+            half_width_m: fp.half_width_m,
+            speed_mps: st.speed_mps,
+            hits: &self.hits,
+        };
+        let on_route = EgoRoute { route: Some(&episode.route), s_m: self.proj.s };
+        self.traffic.reset(map, tables, n_vehicles, episode.traffic_seed(), &ego, &on_route);
         self.episode = Some(episode);
         self.write_obs(obs)
     }
@@ -301,6 +375,21 @@ impl Env {
                 _ => {}
             }
         }
+        // The other road users move after the ego, seeing where it is now.
+        let fp = self.vehicle.footprint();
+        {
+            let ego = EgoState {
+                center: fp.center,
+                yaw_rad: fp.yaw_rad,
+                half_length_m: fp.half_length_m,
+                half_width_m: fp.half_width_m,
+                speed_mps: st.speed_mps,
+                hits: &self.hits,
+            };
+            let on_route = EgoRoute { route: Some(route), s_m: proj.s };
+            self.traffic.step(map, self.cfg.vehicle.dt_s, self.time_s, &ep.light_offsets_s, &ego, &on_route);
+        }
+
         let in_junction = junction.is_some() || route_lane.junction.is_some();
         let sidewalk = on_sidewalk && !on_driving;
         let off_road = !on_driving && !on_sidewalk;
@@ -360,12 +449,24 @@ impl Env {
         }
         self.lane_invasions += invasions;
 
-        // Collision of the footprint with anything tall enough.
-        let fp = self.vehicle.footprint();
-        let collision = world
+        // Collision of the footprint with anything tall enough: the scene
+        // first, then the agents.
+        let collision_kind = if world
             .scene
             .first_overlap(fp.center, fp.half_length_m, fp.half_width_m, fp.yaw_rad, self.cfg.collision_min_height_m)
-            .is_some();
+            .is_some()
+        {
+            Some(CollisionKind::Static)
+        } else {
+            let me = crate::traffic::junction::Obb::new(fp.center, fp.yaw_rad, fp.half_length_m, fp.half_width_m);
+            self.traffic
+                .bodies()
+                .iter()
+                .any(|b| b.height_m >= self.cfg.collision_min_height_m && me.overlaps(&b.obb()))
+                .then_some(CollisionKind::Vehicle)
+        };
+        let collision = collision_kind.is_some();
+        let ahead = self.traffic.nearest_on_route(&self.route_runs, proj.s, fp.half_length_m);
 
         // Traffic light at the next stop line on the route.
         let mut red_violation = false;
@@ -455,6 +556,9 @@ impl Env {
         let now = Snapshot { lane_offset_m: lane_offset, speed_mps: st.speed_mps };
         let reason = termination::check(&self.cfg, goal_reached, collision, &counters, &now);
         self.done = reason;
+        if reason == Some(TerminationReason::Collision) {
+            self.collision_kind = collision_kind;
+        }
 
         let a = st.applied;
         q[Q::Speed as usize] = st.speed_mps as f32;
@@ -494,6 +598,18 @@ impl Env {
         q[Q::GoalReached as usize] = goal_reached as u8 as f32;
         q[Q::LaneOffset as usize] = lane_offset as f32;
         q[Q::LaneHeadingError as usize] = lane_heading_error as f32;
+        q[Q::CollisionKind as usize] = collision_kind.map_or(0.0, |k| k as u8 as f32);
+        let (d_ahead, closing, ttc) = match ahead {
+            None => (-1.0, 0.0, -1.0),
+            Some((gap, v_agent)) => {
+                let closing = st.speed_mps - v_agent;
+                let ttc = if gap <= 0.0 { 0.0 } else if closing > 0.0 { gap / closing } else { -1.0 };
+                (gap.max(0.0), closing, ttc)
+            }
+        };
+        q[Q::AgentAheadDistance as usize] = d_ahead as f32;
+        q[Q::AgentClosingSpeed as usize] = closing as f32;
+        q[Q::TimeToCollision as usize] = ttc as f32;
         q[Q::EpisodeStep as usize] = self.step as f32;
 
         self.write_obs(obs)?;
@@ -511,6 +627,7 @@ impl Env {
             steps: self.step,
             success: reason == TerminationReason::Goal,
             collision: reason == TerminationReason::Collision,
+            collision_kind: self.collision_kind,
             d0_m: d0,
             d_final_m: self.remaining_m,
             route_completion: if d0 > 0.0 { (1.0 - self.remaining_m / d0).clamp(0.0, 1.0) } else { 1.0 },
@@ -580,7 +697,7 @@ impl Env {
 
         if self.cfg.lidar.n_bins > 0 {
             let fp_yaw = st.yaw_rad;
-            self.lidar.scan(&self.world.scene, p, fp_yaw, &mut obs[off::LIDAR..])?;
+            self.lidar.scan_with_agents(&self.world.scene, self.traffic.bodies(), p, fp_yaw, &mut obs[off::LIDAR..])?;
         }
         Ok(())
     }

@@ -34,6 +34,7 @@ fn episode(world: &World, from: Vec2, to: Vec2, heading: f64, yaw_offset: f64, o
         d_min_m: 0.0,
         d_max_m: route.length_m() + 1.0,
         route,
+        traffic_seed: None,
     }
 }
 
@@ -506,4 +507,79 @@ fn off_the_road_the_offset_is_from_the_lane_left_not_from_the_route() {
         }
     }
     assert!(off_lane > 10, "{off_lane} steps off the road");
+}
+
+#[test]
+fn driving_into_an_npc_ends_as_a_vehicle_collision_after_closing_in() {
+    // An NPC crawling (desired speed 0.5 m/s) 60 m ahead in the ego's lane;
+    // the ego at full throttle runs into it.
+    let w = world(test_maps::straight_road(400.0, 1), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(380.0, -1.75), 0.0, 0.0, vec![]);
+    let mut cfg = EnvConfig::default();
+    cfg.traffic.vehicles_per_km = 1.0;
+    cfg.traffic.idm.desired_speed_mps = Some(0.5);
+    let mut r = Run::new(&w, cfg, ep);
+    assert!(r.env.traffic().n_vehicles() >= 1);
+    let (lane, s) = {
+        let map = &w.map;
+        let (l, s) = lane_at(map, Vec2::new(80.0, -1.75), 0.0);
+        (l, s)
+    };
+    let n = r.env.traffic().n_vehicles();
+    let t = r.env.traffic_mut();
+    t.place(&w.map, 0, lane, s, 0.0);
+    // The others far away on the other lane, behind the ego.
+    let other = lane_at(&w.map, Vec2::new(10.0, 1.75), std::f64::consts::PI).0;
+    for i in 1..n {
+        t.place(&w.map, i, other, w.map.lane(other).length() - 5.0 - 10.0 * i as f64, 0.0);
+    }
+    let mut last_gap = f32::INFINITY;
+    let mut saw_ttc = false;
+    let mut reason = None;
+    for _ in 0..600 {
+        reason = r.step(0.0, 1.0, 0.0);
+        if reason.is_some() {
+            break;
+        }
+        let gap = r.q(Q::AgentAheadDistance);
+        assert!(gap >= 0.0, "the NPC is ahead on the route");
+        assert!(gap <= last_gap + 0.1, "closing in: {gap} after {last_gap}");
+        last_gap = gap;
+        if r.q(Q::AgentClosingSpeed) > 0.5 {
+            let ttc = r.q(Q::TimeToCollision);
+            assert!((ttc - gap / r.q(Q::AgentClosingSpeed)).abs() < 1e-3 * ttc.max(1.0));
+            saw_ttc = true;
+        }
+        assert_eq!(r.q(Q::CollisionKind), 0.0);
+    }
+    assert_eq!(reason, Some(TerminationReason::Collision));
+    assert!(saw_ttc);
+    assert_eq!(r.q(Q::CollisionKind), CollisionKind::Vehicle as u8 as f32);
+    let s = r.env.summary().unwrap();
+    assert_eq!(s.collision_kind, Some(CollisionKind::Vehicle));
+    assert!(last_gap < 2.0, "it touched after a small gap, not from afar ({last_gap})");
+}
+
+#[test]
+fn hitting_a_static_obstacle_is_a_static_collision_and_no_agent_is_ahead() {
+    // A wall beside the road (obstacles never stand on driving lanes); the
+    // ego steers into it.
+    let w = world(test_maps::straight_road(400.0, 1), vec![Obstacle {
+        shape: ObstacleShape::Box { center: [70.0, -8.0], half_length_m: 50.0, half_width_m: 1.0, yaw_rad: 0.0 },
+        height_m: 2.0,
+        class: ObstacleClass::Wall,
+    }]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(380.0, -1.75), 0.0, 0.0, vec![]);
+    let mut r = Run::new(&w, EnvConfig::default(), ep);
+    let mut reason = None;
+    for _ in 0..600 {
+        reason = r.step(-0.15, 0.6, 0.0);
+        assert_eq!((r.q(Q::AgentAheadDistance), r.q(Q::AgentClosingSpeed), r.q(Q::TimeToCollision)), (-1.0, 0.0, -1.0));
+        if reason.is_some() {
+            break;
+        }
+    }
+    assert_eq!(reason, Some(TerminationReason::Collision));
+    assert_eq!(r.q(Q::CollisionKind), CollisionKind::Static as u8 as f32);
+    assert_eq!(r.env.summary().unwrap().collision_kind, Some(CollisionKind::Static));
 }
