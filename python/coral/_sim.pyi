@@ -23,6 +23,7 @@ __all__ = [
     "observation_layout",
     "default_config",
     "derive_seed",
+    "collision_kinds",
     "_after_fork_in_child",
     "DEFAULT_PRESET",
     "N_QUANTITIES",
@@ -146,6 +147,9 @@ class BatchEnv:
     def terminal_poses(self) -> npt.NDArray[np.float64]:
         """(n_envs, 3) poses the last finished episodes ended with (valid
         where `done()` is non-zero)."""
+    def agent_poses(self, i: int) -> npt.NDArray[np.float64]:
+        """(n_agents, 7) other road users of env i: x, y (m), yaw (rad),
+        length, width (m), speed (m/s), kind (1 = vehicle)."""
     def light_states(self, i: int) -> list[int]:
         """State of every light for env i: 1 green, 2 yellow, 3 red."""
     def set_stage(self, stage: str) -> None:
@@ -156,6 +160,7 @@ class BatchEnv:
 def town_presets() -> list[str]: ...
 def quantity_names() -> list[str]: ...
 def termination_reasons() -> list[tuple[int, str]]: ...
+def collision_kinds() -> list[tuple[int, str]]: ...
 def camera_classes() -> list[str]: ...
 def observation_layout(n_lidar: int = 64) -> list[dict[str, Any]]: ...
 def default_config() -> str: ...

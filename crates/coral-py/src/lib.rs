@@ -444,6 +444,7 @@ impl PyBatchEnv {
                     d.set_item("steps", s.steps)?;
                     d.set_item("success", s.success)?;
                     d.set_item("collision", s.collision)?;
+                    d.set_item("collision_kind", s.collision_kind.map(|k| k.name()))?;
                     d.set_item("d0_m", s.d0_m)?;
                     d.set_item("d_final_m", s.d_final_m)?;
                     d.set_item("route_completion", s.route_completion)?;
@@ -489,6 +490,35 @@ impl PyBatchEnv {
         a
     }
 
+    /// The other road users of env i now, (n_agents, 7): x, y (m), yaw
+    /// (rad), length, width (m), speed (m/s) and kind (1 = vehicle).
+    fn agent_poses<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        if i >= self.inner.n_envs() {
+            return Err(errors::InputError::new_err(format!("env index {i} out of range ({} envs)", self.inner.n_envs())));
+        }
+        let bodies = self.inner.env(i).traffic().bodies();
+        let a = PyArray2::zeros(py, [bodies.len(), 7], false);
+        {
+            let mut w = a.readwrite();
+            let s = w.as_slice_mut().expect("fresh array is contiguous");
+            for (k, b) in bodies.iter().enumerate() {
+                let kind = match b.kind {
+                    coral_sim::traffic::AgentKind::Vehicle => 1.0,
+                };
+                s[7 * k..7 * k + 7].copy_from_slice(&[
+                    b.center.x,
+                    b.center.y,
+                    b.yaw_rad,
+                    2.0 * b.half_length_m,
+                    2.0 * b.half_width_m,
+                    b.speed_mps,
+                    kind,
+                ]);
+            }
+        }
+        Ok(a)
+    }
+
     /// State of every traffic light as seen by env i: 1 green, 2 yellow, 3 red.
     fn light_states(&self, i: usize) -> PyResult<Vec<u32>> {
         if i >= self.inner.n_envs() {
@@ -528,6 +558,12 @@ impl PyBatchEnv {
         }
         Ok(a)
     }
+}
+
+/// (code, name) of each collision kind (the `collision_kind` quantity).
+#[pyfunction]
+fn collision_kinds() -> Vec<(u8, &'static str)> {
+    coral_sim::env::CollisionKind::ALL.iter().map(|k| (*k as u8, k.name())).collect()
 }
 
 /// Called in a child process after `fork()`; see `coral/__init__.py`.
@@ -612,6 +648,7 @@ fn _sim(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(default_config, m)?)?;
     m.add_function(wrap_pyfunction!(_after_fork_in_child, m)?)?;
     m.add_function(wrap_pyfunction!(derive_seed, m)?)?;
+    m.add_function(wrap_pyfunction!(collision_kinds, m)?)?;
     m.add("DEFAULT_PRESET", coral_sim::town::DEFAULT_PRESET)?;
     m.add("N_QUANTITIES", N_QUANTITIES)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

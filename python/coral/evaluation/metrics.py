@@ -8,6 +8,9 @@ A *result* is one finished episode: the simulator's episode summary
 * ``reason`` (str): why the episode ended (``coral.sim.quantities.REASONS`` values);
 * ``steps`` (int): simulation steps taken (20 Hz);
 * ``success``, ``collision`` (bool);
+* ``collision_kind`` (optional; ``"static"``, ``"vehicle"`` or None): what
+  a collision hit. A collision result without it (written before traffic
+  existed) counts as static: the world had nothing else to hit;
 * ``route_completion`` (float in [0, 1]): ``clip(1 - d_final/d0, 0, 1)``;
 * ``mean_lateral_m`` (float, m): mean |e_lat| over the episode's steps;
 * ``lane_invasions``, ``off_route_steps``, ``red_encounters``,
@@ -16,7 +19,9 @@ A *result* is one finished episode: the simulator's episode summary
 Definitions (Section "Evaluation protocol and metrics" of the paper):
 
 * ``success_pct`` P_succ: 100 x episodes that reached the goal / episodes.
-* ``collision_pct`` P_coll: 100 x episodes ended by collision / episodes.
+* ``collision_pct`` P_coll: 100 x episodes ended by collision / episodes;
+  ``collisions_by_kind`` splits the count by what was hit (every kind,
+  zeros included) and ``collision_<kind>_pct`` the rate.
 * ``off_route_pct`` P_off: 100 x off-route steps / steps, over all
   evaluation timesteps pooled (long episodes weigh more).
 * ``mean_lateral_m`` e_lat (m): mean of the per-step lateral deviation over
@@ -42,7 +47,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
-from coral.sim.quantities import REASONS
+from coral.sim.quantities import COLLISION_KINDS, REASONS
 
 #: Keys every result must have for :func:`summarize`.
 REQUIRED_KEYS = (
@@ -78,6 +83,9 @@ def _check(r: Mapping[str, Any], where: str) -> None:
         v = r[k]
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise ResultError(f"{where}: {k} {v!r} is not an integer >= 0")
+    kind = r.get("collision_kind")
+    if kind is not None and kind not in COLLISION_KINDS.values():
+        raise ResultError(f"{where}: collision_kind {kind!r} is not one of {sorted(COLLISION_KINDS.values())}")
     if r["off_route_steps"] > steps:
         raise ResultError(f"{where}: off_route_steps {r['off_route_steps']} exceeds steps {steps}")
     for k in ("route_completion", "mean_lateral_m"):
@@ -102,6 +110,10 @@ def summarize(results: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     steps = sum(int(r["steps"]) for r in rs)
     successes = sum(bool(r["success"]) for r in rs)
     collisions = sum(bool(r["collision"]) for r in rs)
+    by_kind = {name: 0 for name in COLLISION_KINDS.values()}
+    for r in rs:
+        if r["collision"]:
+            by_kind[r.get("collision_kind") or "static"] += 1
     ended = {name: 0 for name in REASONS.values()}
     for r in rs:
         ended[r["reason"]] += 1
@@ -114,6 +126,8 @@ def summarize(results: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
         "collisions": collisions,
         "success_pct": _pct(successes, n),
         "collision_pct": _pct(collisions, n),
+        "collisions_by_kind": by_kind,
+        **{f"collision_{kind}_pct": _pct(c, n) for kind, c in by_kind.items()},
         "off_route_pct": _pct(sum(int(r["off_route_steps"]) for r in rs), steps),
         "mean_lateral_m": (sum(float(r["mean_lateral_m"]) * int(r["steps"]) for r in rs) / steps) if steps else None,
         "lane_invasion_pct": _pct(sum(int(r["lane_invasions"]) for r in rs), steps),

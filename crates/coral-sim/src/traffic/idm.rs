@@ -85,19 +85,38 @@ impl IdmParams {
     /// the caller's position guard keeps the gap from closing.
     #[inline]
     pub fn accel(&self, v_mps: f64, v0_mps: f64, leader: Option<(f64, f64)>) -> f64 {
-        let free = if v0_mps > 0.0 { 1.0 - (v_mps / v0_mps).powf(self.exponent) } else { -1.0 };
-        let interaction = match leader {
-            None => 0.0,
-            Some((gap_m, dv_mps)) => {
-                let s_star = self.min_gap_m
-                    + (v_mps * self.time_headway_s
-                        + v_mps * dv_mps / (2.0 * (self.max_accel_mps2 * self.comfort_decel_mps2).sqrt()))
-                    .max(0.0);
-                let r = s_star / gap_m.max(1e-3);
-                r * r
-            }
+        let interaction = leader.map_or(0.0, |(gap_m, dv_mps)| self.interaction(v_mps, gap_m, dv_mps));
+        self.max_accel_mps2 * (self.free_term(v_mps, v0_mps) - interaction)
+    }
+
+    /// `1 - (v / v0)^delta` (-1 for a desired speed of zero).
+    #[inline]
+    pub fn free_term(&self, v_mps: f64, v0_mps: f64) -> f64 {
+        if v0_mps <= 0.0 {
+            return -1.0;
+        }
+        let x = v_mps / v0_mps;
+        // delta = 4 (the default) without powf: it is the IDM's hot spot.
+        let p = if self.exponent == 4.0 {
+            let x2 = x * x;
+            x2 * x2
+        } else {
+            x.powf(self.exponent)
         };
-        self.max_accel_mps2 * (free - interaction)
+        1.0 - p
+    }
+
+    /// `(s* / s)^2` for a leader at gap `gap_m` closing at `dv_mps`. The
+    /// acceleration towards several leaders is the minimum over them, i.e.
+    /// the free term less the largest interaction.
+    #[inline]
+    pub fn interaction(&self, v_mps: f64, gap_m: f64, dv_mps: f64) -> f64 {
+        let s_star = self.min_gap_m
+            + (v_mps * self.time_headway_s
+                + v_mps * dv_mps / (2.0 * (self.max_accel_mps2 * self.comfort_decel_mps2).sqrt()))
+            .max(0.0);
+        let r = s_star / gap_m.max(1e-3);
+        r * r
     }
 }
 
@@ -115,6 +134,9 @@ mod tests {
         // At the desired speed: zero; above it: braking.
         assert!(p.accel(10.0, 10.0, None).abs() < 1e-12);
         assert!(p.accel(12.0, 10.0, None) < 0.0);
+        // The delta = 4 fast path agrees with powf.
+        let q = IdmParams { exponent: 4.000000001, ..p };
+        assert!((p.accel(7.3, 11.0, None) - q.accel(7.3, 11.0, None)).abs() < 1e-8);
     }
 
     #[test]

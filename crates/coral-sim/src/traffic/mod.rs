@@ -35,12 +35,18 @@
 //! position guard keeps an NPC from advancing past the rear of its leader or
 //! into an ungranted zone within one step, whatever the IDM asked.
 //!
-//! # What is not handled (counted in the town test)
+//! # What is not handled
 //!
-//! Two bodies can still touch where lanes that are one another's successor
-//! overlap elsewhere than at their joint, or where an NPC whose body still
-//! hangs over the previous lane meets one that is crossing there; the town
-//! test counts such overlaps and bounds them.
+//! * Geometry the zone table cannot express: lanes that are one another's
+//!   successor but also overlap away from their joint, and a body whose rear
+//!   still hangs over the previous lane meeting a vehicle crossing there.
+//!   `tests/traffic_towns.rs` counts NPC-NPC overlaps over 10,000 steps on
+//!   every built-in and shared CARLA town at 10 vehicles per km and finds
+//!   none.
+//! * An ego whose centre is on no driving lane is not seen as a leader
+//!   (NPCs may then drive into it: a collision of the ego's episode).
+//! * NPCs do not change lanes, overtake or yield to the ego at junctions
+//!   (the ego reserves nothing); a gridlock is broken by the stuck respawn.
 
 pub mod idm;
 pub mod junction;
@@ -52,7 +58,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SimError};
-use crate::geom::{heading_vec, Vec2};
+use crate::geom::Vec2;
 use crate::map::{LaneHit, LaneId, LaneType, LightState, Map};
 use crate::route::Route;
 pub use idm::IdmParams;
@@ -227,6 +233,8 @@ struct Npc {
     granted: [u32; MAX_GRANTS],
     n_granted: usize,
     stopped_s: f64,
+    /// Centreline segment of `s` on path[0] (usize::MAX: unknown).
+    seg: usize,
 }
 
 impl Npc {
@@ -246,6 +254,7 @@ impl Npc {
             granted: [0; MAX_GRANTS],
             n_granted: 0,
             stopped_s: 0.0,
+            seg: usize::MAX,
         }
     }
 
@@ -263,6 +272,9 @@ impl Npc {
 /// An agent's centre on a lane, for the leader search: sorted by (lane, s).
 #[derive(Debug, Clone, Copy)]
 struct Occ {
+    /// Sort key: the lane in the high half, `s` as f32 bits (ordered like
+    /// the values, `s` being >= 0) in the low half.
+    key: u64,
     lane: LaneId,
     s: f64,
     /// NPC index, or [`EGO`].
@@ -273,6 +285,11 @@ struct Occ {
 }
 
 const EGO: u32 = u32::MAX;
+
+#[inline]
+fn occ_key(lane: LaneId, s: f64) -> u64 {
+    ((lane as u64) << 32) | (s.max(0.0) as f32).to_bits() as u64
+}
 
 /// What phase A decided for one NPC.
 #[derive(Debug, Clone, Copy, Default)]
@@ -424,7 +441,6 @@ impl Traffic {
         self.held.resize(nz, 0);
         self.claimed.clear();
         self.claimed.resize(nz, u32::MAX);
-        self.tables = Some(tables);
         self.npcs.resize(n_vehicles, Npc::idle());
         let cap = 2 * n_vehicles + 16;
         self.occ.reserve(cap.saturating_sub(self.occ.capacity()));
@@ -433,8 +449,9 @@ impl Traffic {
         self.want.reserve((4 * MAX_GRANTS).saturating_sub(self.want.capacity()));
         self.bodies.reserve(n_vehicles.saturating_sub(self.bodies.capacity()));
         for i in 0..n_vehicles {
-            self.spawn(map, i, ego, route);
+            self.spawn(&tables, map, i, ego, route);
         }
+        self.tables = Some(tables);
         self.write_bodies();
     }
 
@@ -465,8 +482,7 @@ impl Traffic {
 
     /// Places NPC `i` at a free random spot; leaves it inactive if none of
     /// the attempts found one.
-    fn spawn(&mut self, map: &Map, i: usize, ego: &EgoState<'_>, route: &EgoRoute<'_>) {
-        let tables = self.tables.clone().expect("tables set before spawning");
+    fn spawn(&mut self, tables: &TrafficTables, map: &Map, i: usize, ego: &EgoState<'_>, route: &EgoRoute<'_>) {
         self.release_all(i);
         self.npcs[i].active = false;
         let hl = self.half_length_m;
@@ -503,6 +519,7 @@ impl Traffic {
             n.request_step = u32::MAX;
             n.n_granted = 0;
             n.stopped_s = 0.0;
+            n.seg = usize::MAX;
             self.extend_path(map, i);
             self.update_pose(map, i);
             return;
@@ -524,6 +541,7 @@ impl Traffic {
         n.s = s;
         n.v = v_mps;
         n.stopped_s = 0.0;
+        n.seg = usize::MAX;
         self.extend_path(map, i);
         self.update_pose(map, i);
         self.write_bodies();
@@ -561,9 +579,22 @@ impl Traffic {
     fn update_pose(&mut self, map: &Map, i: usize) {
         let n = &mut self.npcs[i];
         let c = &map.lane(n.path[0]).centerline;
-        n.pos = c.point_at(n.s);
-        n.yaw = c.heading_at(n.s);
-        n.dir = heading_vec(n.yaw);
+        let (pts, cum) = (c.points(), c.cum_lengths());
+        let last = pts.len() - 2;
+        // The segment of the last step is the search start (what
+        // `Polyline::segment_at` would find, without its binary search).
+        if n.seg > last || cum[n.seg] > n.s {
+            n.seg = c.segment_at(n.s);
+        }
+        while n.seg < last && cum[n.seg + 1] <= n.s {
+            n.seg += 1;
+        }
+        let (a, b) = (pts[n.seg], pts[n.seg + 1]);
+        let len = cum[n.seg + 1] - cum[n.seg];
+        let u = ((n.s - cum[n.seg]) / len).clamp(0.0, 1.0);
+        n.pos = a + (b - a) * u;
+        n.dir = (b - a) / len;
+        n.yaw = n.dir.y.atan2(n.dir.x);
     }
 
     fn release_all(&mut self, i: usize) {
@@ -606,7 +637,9 @@ impl Traffic {
             return;
         }
         self.step += 1;
-        let tables = self.tables.clone().expect("tables set at reset");
+        // Taken out for the step (no reference-count traffic on the Arc
+        // every env shares) and put back at the end.
+        let tables = self.tables.take().expect("tables set at reset");
         let zones = &tables.conflicts;
         let p = self.cfg.idm;
         let hl = self.half_length_m;
@@ -615,11 +648,11 @@ impl Traffic {
         // lane), and the ego wherever its centre is on a driving lane.
         self.occ.clear();
         for (i, n) in self.npcs.iter().enumerate().filter(|(_, n)| n.active) {
-            self.occ.push(Occ { lane: n.path[0], s: n.s, agent: i as u32, half_length_m: hl, v: n.v });
+            self.occ.push(Occ { key: occ_key(n.path[0], n.s), lane: n.path[0], s: n.s, agent: i as u32, half_length_m: hl, v: n.v });
             if n.s < hl {
                 if let Some(prev) = n.prev_lane {
                     let s = map.lane(prev).length() + n.s;
-                    self.occ.push(Occ { lane: prev, s, agent: i as u32, half_length_m: hl, v: n.v });
+                    self.occ.push(Occ { key: occ_key(prev, s), lane: prev, s, agent: i as u32, half_length_m: hl, v: n.v });
                 }
             }
         }
@@ -629,9 +662,10 @@ impl Traffic {
                 continue;
             }
             let along = (ego.yaw_rad - lane.centerline.heading_at(h.s)).cos() * ego.speed_mps;
-            self.occ.push(Occ { lane: h.lane, s: h.s, agent: EGO, half_length_m: ego.half_length_m, v: along.max(0.0) });
+            let key = occ_key(h.lane, h.s);
+            self.occ.push(Occ { key, lane: h.lane, s: h.s, agent: EGO, half_length_m: ego.half_length_m, v: along.max(0.0) });
         }
-        self.occ.sort_unstable_by(|a, b| a.lane.cmp(&b.lane).then(a.s.total_cmp(&b.s)).then(a.agent.cmp(&b.agent)));
+        self.occ.sort_unstable_by_key(|o| (o.key, o.agent));
 
         // Phase A: leaders, lights and zone requests from the state at the
         // start of the step (so the order of NPCs does not matter).
@@ -801,20 +835,20 @@ impl Traffic {
             let n = &self.npcs[i];
             let v = n.v;
             let v0 = p.desired_speed_mps.unwrap_or_else(|| map.lane(n.path[0]).speed_limit_mps);
-            let mut a = p.accel(v, v0, None);
+            let mut worst = 0.0f64;
             let mut limit = f64::INFINITY;
             if let Some((gap, vl)) = plan.leader {
-                a = a.min(p.accel(v, v0, Some((gap, v - vl))));
+                worst = worst.max(p.interaction(v, gap, v - vl));
                 limit = limit.min(gap - 0.05);
             }
             if let Some(gap) = plan.light_gap {
-                a = a.min(p.accel(v, v0, Some((gap, v))));
+                worst = worst.max(p.interaction(v, gap, v));
             }
             if let Some(entry) = plan.zone_entry {
-                let gap = entry - STOP_MARGIN_M;
-                a = a.min(p.accel(v, v0, Some((gap, v))));
+                worst = worst.max(p.interaction(v, entry - STOP_MARGIN_M, v));
                 limit = limit.min(entry - 0.05);
             }
+            let a = p.max_accel_mps2 * (p.free_term(v, v0) - worst);
             let mut v_new = (v + a * dt_s).max(0.0);
             let mut ds = v_new * dt_s;
             let limit = limit.max(0.0);
@@ -870,6 +904,7 @@ impl Traffic {
                     }
                 }
                 n.s -= len;
+                n.seg = usize::MAX;
                 n.prev_lane = Some(old);
                 n.path.copy_within(1..n.path_len, 0);
                 let shift = n.path_start[1];
@@ -880,7 +915,7 @@ impl Traffic {
                 self.extend_path(map, i);
             }
             if respawn {
-                self.spawn(map, i, ego, route);
+                self.spawn(&tables, map, i, ego, route);
             } else {
                 self.update_pose(map, i);
             }
@@ -888,9 +923,10 @@ impl Traffic {
         // NPCs that found no spot last time try again.
         for i in 0..self.npcs.len() {
             if !self.npcs[i].active {
-                self.spawn(map, i, ego, route);
+                self.spawn(&tables, map, i, ego, route);
             }
         }
+        self.tables = Some(tables);
         self.write_bodies();
     }
 }

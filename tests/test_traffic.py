@@ -1,0 +1,91 @@
+"""Traffic through the Python binding: the env config's ``traffic`` table,
+NPC poses for rendering, collision kinds in summaries, quantities and
+metrics."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+import coral
+from coral import BatchEnv, ConfigError, InputError, World
+from coral.evaluation.metrics import ResultError, summarize
+from coral.sim.quantities import COLLISION_KINDS, QUANTITY
+
+
+def traffic_config(per_km: float, **extra: Any) -> str:
+    return json.dumps({"traffic": {"vehicles_per_km": per_km, **extra}})
+
+
+def test_agent_poses_follow_the_config(world: World) -> None:
+    b = BatchEnv(world, 2, config=traffic_config(3.0), seed=1, threads=1)
+    b.reset()
+    poses = b.agent_poses(0)
+    assert poses.ndim == 2 and poses.shape[1] == 7 and poses.shape[0] > 5
+    assert np.all(poses[:, 6] == 1.0), "all vehicles"
+    assert np.allclose(poses[:, 3], 4.8) and np.allclose(poses[:, 4], 2.1), "the ego's body"
+    for _ in range(40):
+        b.step(np.tile([0.0, 0.3, 0.0], (2, 1)).astype(np.float32))
+    moved = b.agent_poses(0)
+    assert moved.shape == poses.shape and not np.array_equal(moved[:, :2], poses[:, :2])
+    assert np.all(moved[:, 5] >= 0.0)
+    with pytest.raises(InputError, match="out of range"):
+        b.agent_poses(2)
+    static = BatchEnv(world, 1, seed=1, threads=1)
+    static.reset()
+    assert static.agent_poses(0).shape == (0, 7)
+
+
+def test_bad_traffic_config_names_the_field(world: World) -> None:
+    with pytest.raises(ConfigError, match=r"traffic\.vehicles_per_km"):
+        BatchEnv(world, 1, config=traffic_config(-1.0))
+    with pytest.raises(ConfigError, match=r"traffic\.idm\.min_gap_m"):
+        BatchEnv(world, 1, config=traffic_config(1.0, idm={"min_gap_m": -2.0}))
+    with pytest.raises(coral.ParseError, match="vehicles_per_kilometre"):
+        BatchEnv(world, 1, config=json.dumps({"traffic": {"vehicles_per_kilometre": 2}}))
+
+
+def test_traffic_quantities_and_collision_kinds_are_named() -> None:
+    names = coral.quantity_names()
+    for q in ("collision_kind", "agent_ahead_distance", "agent_closing_speed", "time_to_collision"):
+        assert q in QUANTITY
+    assert names[-1] == "episode_step"
+    assert COLLISION_KINDS == {1: "static", 2: "vehicle"}
+
+
+def test_summaries_carry_the_collision_kind(world: World) -> None:
+    # Full throttle straight on: the ego hits something; the summary says what.
+    b = BatchEnv(world, 4, config=traffic_config(8.0), seed=2, threads=1)
+    b.reset()
+    kinds = []
+    for _ in range(3000):
+        b.step(np.tile([0.0, 1.0, 0.0], (4, 1)).astype(np.float32))
+        for s in b.summaries():
+            if s is not None:
+                assert (s["collision_kind"] is not None) == s["collision"]
+                kinds.append(s["collision_kind"])
+    assert kinds and set(kinds) <= {None, "static", "vehicle"}
+
+
+def result(**kw: Any) -> dict[str, Any]:
+    r: dict[str, Any] = dict(seed=1, reason="goal", steps=100, success=True, collision=False, d0_m=120.0,
+                             d_final_m=2.4, route_completion=0.98, mean_lateral_m=0.2, lane_invasions=0,
+                             off_route_steps=0, red_encounters=0, red_violations=0)
+    r.update(kw)
+    return r
+
+
+def test_metrics_split_collisions_by_kind() -> None:
+    crash = dict(reason="collision", success=False, collision=True)
+    m = summarize([result(), result(**crash, collision_kind="vehicle"), result(**crash, collision_kind="static"),
+                   result(**crash, collision_kind="vehicle"), result(**crash)])
+    assert m["collisions"] == 4
+    # A collision without a kind (written before traffic) was static.
+    assert m["collisions_by_kind"] == {"static": 2, "vehicle": 2}
+    assert m["collision_vehicle_pct"] == 40.0 and m["collision_static_pct"] == 40.0
+    assert summarize([])["collisions_by_kind"] == {"static": 0, "vehicle": 0}
+    with pytest.raises(ResultError, match="collision_kind"):
+        summarize([result(**crash, collision_kind="pedestrian")])
