@@ -102,14 +102,21 @@ def main() -> None:
             print(f"| {r['index']} | (did not come to rest in the replay) |||||||||")
             continue
         light = LIGHTS.get(int(s["light_state"]), "?")
-        at_light = light in ("red", "yellow") and 0 <= s["stop_line_distance"] < 25
-        kinds["at a red/yellow light" if at_light else "in a junction" if s["in_junction"] > 0.5 else "on a road"] += 1
+        if light in ("red", "yellow") and 0 <= s["stop_line_distance"] < 25:
+            kind = "at a red/yellow light"
+        elif s["route_remaining"] > 0.95 * float(r["d0_m"]):
+            kind = "at the start (never drove off)"
+        elif s["route_remaining"] < 5.0:
+            kind = "beside the goal (within 5 m of the route's end, not within the goal radius)"
+        else:
+            kind = "in a junction" if s["in_junction"] > 0.5 else "on a road"
+        kinds[kind] += 1
         thr = statistics.fmean(x for x, _ in a) if a else float("nan")
         brk = statistics.fmean(y for _, y in a) if a else float("nan")
         print(f"| {r['index']} | {light} | {s['stop_line_distance']:.1f} | {'yes' if s['in_junction'] > 0.5 else 'no'} "
               f"| {s['lateral_deviation']:.2f} | {s['heading_error']:.2f} | {s['route_remaining']:.0f} | "
               f"{s.get('lidar_min', float('nan')):.3f} | {thr:.2f} | {brk:.2f} |")
-    print("\n" + ", ".join(f"{k}: {v}" for k, v in kinds.most_common()))
+    print("\n" + "; ".join(f"{k}: {v}" for k, v in kinds.most_common()))
 
 
 if __name__ == "__main__":
