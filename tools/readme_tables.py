@@ -76,7 +76,8 @@ def render(readme: str) -> str:
             f = cache[args] / f"{name}.md"
             if not f.is_file():
                 raise FileNotFoundError(f"README marker {spec!r}: the report wrote no {name}.md")
-            return _table(f.read_text(encoding="utf-8"))
+            # The report's own directory (merged reference rows) is a temporary one: name it stably.
+            return _table(f.read_text(encoding="utf-8").replace(str(cache[args]), "REPORT"))
 
         return BLOCK.sub(lambda m: m.group(1) + table(m.group("spec")) + m.group(4), readme)
 
