@@ -54,7 +54,7 @@ from __future__ import annotations
 import json
 import re
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -79,6 +79,23 @@ RUN_FIELDS: dict[str, type] = {
 }
 
 PROGRESS = "progress.csv"
+#: config.json keys that say how a run was executed, not what it trained,
+#: and those that run.json's fields already name: never a difference
+#: between configurations.
+_NOT_SETTINGS = frozenset({"train.sim_threads", "train.checkpoint_every_steps", "train.stage_eval_episodes",
+                           "train.stage_eval_min_steps", "curriculum.reward_schedule",
+                           "curriculum.distance_schedule", "train.lidar_bins", "train.total_steps"})
+
+
+def _flat_settings(d: Any, prefix: str = "") -> dict[str, str]:
+    out: dict[str, str] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat_settings(v, key + "."))
+        elif key not in _NOT_SETTINGS:
+            out[key] = json.dumps(v, sort_keys=True)
+    return out
 
 
 # -- inputs ----------------------------------------------------------------------
@@ -90,6 +107,9 @@ class Run:
 
     path: Path
     info: dict[str, Any]
+    #: config.json flattened to dotted keys (JSON-encoded values), without
+    #: the keys of :data:`_NOT_SETTINGS`; empty for a run without one.
+    settings: dict[str, str] = field(default_factory=dict, compare=False)
 
     @property
     def config_key(self) -> tuple[Any, ...]:
@@ -123,7 +143,30 @@ def read_run_json(path: Path) -> dict[str, Any]:
 
 def read_run(path: str | Path) -> Run:
     p = Path(path)
-    return Run(p, read_run_json(p / RUN_FILE))
+    settings: dict[str, str] = {}
+    cfg = p / "config.json"
+    if cfg.is_file():
+        try:
+            settings = _flat_settings(json.loads(cfg.read_text(encoding="utf-8")))
+        except (json.JSONDecodeError, AttributeError):
+            raise ConfigError(f"{cfg}: not a JSON object of config tables") from None
+    return Run(p, read_run_json(p / RUN_FILE), settings)
+
+
+def _setting_keys(runs: Sequence[Run]) -> list[str]:
+    """The config.json keys, held by every run, whose values differ between
+    runs: what tells configurations apart besides run.json's fields (e.g.
+    a study arm's ``set`` of PPO keys). Keys that only some runs have
+    (written by newer code) are left out, so seeds recorded by two versions
+    stay one configuration."""
+    if not runs or any(not r.settings for r in runs):
+        return []
+    common = set.intersection(*(set(r.settings) for r in runs))
+    return sorted(k for k in common if len({r.settings[k] for r in runs}) > 1)
+
+
+def _group_key(r: Run, keys: Sequence[str]) -> tuple[Any, ...]:
+    return r.config_key + tuple((k, r.settings[k]) for k in keys)
 
 
 @dataclass(frozen=True)
@@ -226,9 +269,10 @@ def read_stage_evals(run: Run) -> dict[int, list[dict[str, Any]]]:
 # -- grouping ----------------------------------------------------------------------
 
 
-def run_label(info: dict[str, Any], differs: set[str] | None = None) -> str:
+def run_label(info: dict[str, Any], differs: set[str] | None = None, settings: dict[str, str] | None = None) -> str:
     """Display name of a configuration: the system, qualified by the run.json
-    fields that tell it from the others (``differs``)."""
+    fields that tell it from the others (``differs``) and by the config
+    keys that do (``"setting:KEY"`` in ``differs``, values from ``settings``)."""
     name = SYSTEMS.get(info["system"], info["system"])
     d = differs if differs is not None else set()
     quals = []
@@ -244,27 +288,34 @@ def run_label(info: dict[str, Any], differs: set[str] | None = None) -> str:
         quals.append(info["map"])
     if "config" in d:
         quals.append(Path(info["config"]).stem)
+    for k in sorted(x for x in d if x.startswith("setting:")):
+        key = k.partition(":")[2]
+        value = json.loads((settings or {}).get(key, "null"))
+        quals.append(f"{key}={value}")
     return f"{name} ({', '.join(quals)})" if quals else name
 
 
 def _group_runs(runs: Sequence[Run], check_seeds: bool = True) -> list[tuple[str, list[Run]]]:
     """Runs grouped by configuration (first-seen order), with labels; two
     runs of one configuration and seed are an error when ``check_seeds``."""
+    keys = _setting_keys(runs)
     groups: dict[tuple[Any, ...], list[Run]] = {}
     for r in runs:
-        groups.setdefault(r.config_key, []).append(r)
-    firsts = [g[0].info for g in groups.values()]
+        groups.setdefault(_group_key(r, keys), []).append(r)
+    firsts = [g[0] for g in groups.values()]
     out = []
     for g in groups.values():
         info = g[0].info
-        same_system = [f for f in firsts if f["system"] == info["system"]]
-        differs = {k for k in RUN_FIELDS if k not in ("seed", "system") and len({json.dumps(f[k]) for f in same_system}) > 1}
+        same_system = [f for f in firsts if f.info["system"] == info["system"]]
+        differs = {k for k in RUN_FIELDS if k not in ("seed", "system")
+                   and len({json.dumps(f.info[k]) for f in same_system}) > 1}
+        differs |= {f"setting:{k}" for k in keys if len({f.settings[k] for f in same_system}) > 1}
         seeds = [r.seed for r in g]
         dup = sorted({s for s in seeds if seeds.count(s) > 1})
         if dup and check_seeds:
             raise ConfigError(f"runs {', '.join(str(r.path) for r in g if r.seed in dup)} share configuration and "
                               f"seed {dup[0]}")
-        out.append((run_label(info, differs), sorted(g, key=lambda r: r.seed)))
+        out.append((run_label(info, differs, g[0].settings), sorted(g, key=lambda r: r.seed)))
     return out
 
 
@@ -369,9 +420,11 @@ def _eval_groups(evals: Sequence[Evaluation]) -> list[tuple[str, list[Evaluation
     a run stand alone, labelled by policy."""
     with_run = [e for e in evals if e.run is not None]
     groups: list[tuple[str, list[Evaluation]]] = []
-    run_groups = _group_runs([e.run for e in with_run if e.run is not None], check_seeds=False)
+    all_runs = [e.run for e in with_run if e.run is not None]
+    keys = _setting_keys(all_runs)
+    run_groups = _group_runs(all_runs, check_seeds=False)
     for label, rs in run_groups:
-        members = [e for e in with_run if e.run is not None and e.run.config_key == rs[0].config_key]
+        members = [e for e in with_run if e.run is not None and _group_key(e.run, keys) == _group_key(rs[0], keys)]
         groups.append((label, members))
     # Reference rows (built-in policies) last.
     for e in sorted((e for e in evals if e.run is None), key=lambda e: e.builtin):

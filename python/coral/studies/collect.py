@@ -100,10 +100,27 @@ def report_inputs(study_dir: Path, out: Path) -> dict[str, Any]:
         return [str(study_dir / j.out) for j in _present(study_dir, es, missing)]
 
     factorial, lidar = ablation(rep["factorial"]), ablation(rep["lidar"])
-    sources = [str(study_dir / j.out) for j in trains + cross] + _merge_references(study_dir, refs, out)
+    by_name = {j.name: j for j in jobs}
+
+    def with_run(e: Job) -> str:
+        # RUN:EVAL where the run's directory is there: its config.json tells
+        # arms that differ only in `set` keys apart (an eval has no config.json).
+        run = next((by_name[d] for d in e.deps if by_name[d].kind == "train"), None)
+        if run is not None and (study_dir / run.out / RUN_FILE).is_file():
+            return f"{study_dir / run.out}:{study_dir / e.out}"
+        return str(study_dir / e.out)
+
+    sources = ([str(study_dir / j.out) for j in trains] + [with_run(j) for j in cross]
+               + _merge_references(study_dir, refs, out))
     arms = {a["name"]: a for a in st["arms"]}
     first = rep["per_stage"][0] if rep["per_stage"] else st["arms"][0]["name"]
-    return {"sources": sources, "factorial": factorial, "lidar": lidar, "config": arms[first]["config"],
+    config = arms[first]["config"]
+    if not Path(config).is_file():
+        # study.json names the config where the study ran; a copy of the
+        # study directory elsewhere has each run's own copy of it.
+        copies = [study_dir / j.out / "config.toml" for j in trains if j.arm == first]
+        config = next((str(c) for c in copies if c.is_file()), None)
+    return {"sources": sources, "factorial": factorial, "lidar": lidar, "config": config,
             "missing": sorted(set(missing))}
 
 
