@@ -732,9 +732,10 @@ mod tests {
         assert_ne!(a.0, trace(1, 5, 400).0);
     }
 
-    #[test]
-    fn restore_replays_an_episode_with_traffic_to_the_exact_state() {
-        let mut a = BatchEnv::new(grid_world(), traffic_cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
+    /// A batch of 3 run for 300 autopilot steps, and env 1's episode in
+    /// progress: (batch, action buffer, stream position, spec, its actions).
+    fn record_env1(cfg: EnvConfig) -> (BatchEnv, Vec<f32>, u64, EpisodeSpec, Vec<f32>) {
+        let mut a = BatchEnv::new(grid_world(), cfg, 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
         a.reset(None).unwrap();
         let mut acts = vec![0.0f32; 9];
         let mut recorded: Vec<f32> = Vec::new();
@@ -752,6 +753,12 @@ mod tests {
             }
         }
         assert!(!recorded.is_empty());
+        (a, acts, started, episode, recorded)
+    }
+
+    #[test]
+    fn restore_replays_an_episode_with_traffic_to_the_exact_state() {
+        let (mut a, mut acts, started, episode, recorded) = record_env1(traffic_cfg());
         // The spec goes through JSON, as a checkpoint stores it.
         let episode = EpisodeSpec::from_json(&episode.to_json()).unwrap();
         let mut b = BatchEnv::new(grid_world(), traffic_cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
@@ -880,23 +887,7 @@ mod tests {
     fn restore_replays_an_episode_to_the_exact_state() {
         // Run a batch for a while, record env 1's episode and actions, rebuild
         // it in a fresh batch, and step both on: bit-identical from there.
-        let mut a = BatchEnv::new(grid_world(), cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
-        a.reset(None).unwrap();
-        let mut acts = vec![0.0f32; 9];
-        let mut recorded: Vec<f32> = Vec::new();
-        let mut started = a.started(1);
-        let mut episode = a.env(1).episode().unwrap().clone();
-        for _ in 0..300 {
-            a.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
-            a.step(&acts).unwrap();
-            if a.done()[1] != RUNNING {
-                recorded.clear();
-                started = a.started(1);
-                episode = a.env(1).episode().unwrap().clone();
-            } else {
-                recorded.extend_from_slice(&acts[3..6]);
-            }
-        }
+        let (mut a, mut acts, started, episode, recorded) = record_env1(cfg());
         let mut b = BatchEnv::new(grid_world(), cfg(), 3, 1, EpisodeSource::Sampled { base_seed: 4 }).unwrap();
         b.reset(None).unwrap();
         b.restore(1, started, episode.clone(), &recorded, &[]).unwrap();

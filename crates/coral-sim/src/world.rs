@@ -22,8 +22,11 @@ pub struct World {
     ground_raster: OnceLock<GroundRaster>,
     /// Traffic tables (conflict zones, spawn lanes) per body size (half
     /// length and width, as f64 bits), built on first use like the raster.
-    traffic_tables: Mutex<Vec<((u64, u64), Arc<TrafficTables>)>>,
+    traffic_tables: Mutex<Vec<(BodyBits, Arc<TrafficTables>)>>,
 }
+
+/// A body's half length and half width as f64 bits (the traffic tables' key).
+type BodyBits = (u64, u64);
 
 impl World {
     /// Builds the map and scene and checks that no obstacle stands on a

@@ -62,12 +62,14 @@ fn scan_does_not_allocate() {
             }
         })
         .collect();
+    let mut with_agents = 0.0f32;
     let before = common::allocations();
     for k in 0..1000 {
         let p = Vec2::new((k % 50) as f64 * 0.7 - 20.0, 2.5);
         lidar.scan_with_agents(&scene, &agents, p, (k % 50) as f64 * 0.1, &mut out).unwrap();
-        acc += out.iter().sum::<f32>();
+        with_agents += out.iter().sum::<f32>();
     }
     let after = common::allocations();
+    assert!(with_agents > 0.0);
     assert_eq!(after - before, 0, "scan with agents allocated {} times in 1000 scans", after - before);
 }

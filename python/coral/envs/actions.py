@@ -18,6 +18,7 @@ two matrices serve numpy here and the ONNX graph of ``coral export``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
@@ -47,8 +48,14 @@ class ActionSpace:
         return gym.spaces.Box(np.array(self.low, dtype=np.float32), np.array(self.high, dtype=np.float32),
                               dtype=np.float32)
 
-    def matrices(self) -> tuple[F32, F32]:
+    @cached_property
+    def _matrices(self) -> tuple[F32, F32]:
+        # Built once: to_sim runs on every training step.
         return np.array(self.linear, dtype=np.float32), np.array(self.folded, dtype=np.float32)
+
+    def matrices(self) -> tuple[F32, F32]:
+        lin, fold = self._matrices
+        return lin.copy(), fold.copy()
 
     def to_sim(self, actions: npt.ArrayLike) -> F32:
         """The simulator's (n, 3) actions for the policy's (n, dim)."""
@@ -61,7 +68,7 @@ class ActionSpace:
             # Before the mapping spreads it over the simulator's actions.
             i, j = (int(x) for x in bad[0])
             raise InputError(f"{self.name}: action {self.names[j]} of env {i} is {a[i, j]} (must be finite)")
-        lin, fold = self.matrices()
+        lin, fold = self._matrices
         out: F32 = a @ lin + np.abs(a) @ fold
         return out
 

@@ -279,16 +279,9 @@ impl Env {
         let tables = (n_vehicles > 0).then(|| self.world.traffic_tables(fp.half_length_m, fp.half_width_m));
         self.hits.clear();
         map.lanes_at(&st.position, &mut self.hits);
-        let ego = EgoState {
-            center: fp.center,
-            yaw_rad: fp.yaw_rad,
-            half_length_m: fp.half_length_m,
-            half_width_m: fp.half_width_m,
-            speed_mps: st.speed_mps,
-            hits: &self.hits,
-        };
         let on_route = EgoRoute { route: Some(&episode.route), s_m: self.proj.s };
-        self.traffic.reset(map, tables, n_vehicles, episode.traffic_seed(), &ego, &on_route);
+        self.traffic.reset(map, tables, n_vehicles, episode.traffic_seed(), &EgoState::new(&fp, st.speed_mps, &self.hits),
+                           &on_route);
         self.episode = Some(episode);
         self.write_obs(obs)
     }
@@ -377,18 +370,9 @@ impl Env {
         }
         // The other road users move after the ego, seeing where it is now.
         let fp = self.vehicle.footprint();
-        {
-            let ego = EgoState {
-                center: fp.center,
-                yaw_rad: fp.yaw_rad,
-                half_length_m: fp.half_length_m,
-                half_width_m: fp.half_width_m,
-                speed_mps: st.speed_mps,
-                hits: &self.hits,
-            };
-            let on_route = EgoRoute { route: Some(route), s_m: proj.s };
-            self.traffic.step(map, self.cfg.vehicle.dt_s, self.time_s, &ep.light_offsets_s, &ego, &on_route);
-        }
+        let on_route = EgoRoute { route: Some(route), s_m: proj.s };
+        self.traffic.step(map, self.cfg.vehicle.dt_s, self.time_s, &ep.light_offsets_s,
+                          &EgoState::new(&fp, st.speed_mps, &self.hits), &on_route);
 
         let in_junction = junction.is_some() || route_lane.junction.is_some();
         let sidewalk = on_sidewalk && !on_driving;

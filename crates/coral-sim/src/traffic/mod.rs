@@ -61,6 +61,7 @@ use crate::error::{Result, SimError};
 use crate::geom::Vec2;
 use crate::map::{LaneHit, LaneId, LaneType, LightState, Map};
 use crate::route::Route;
+use crate::vehicle::Footprint;
 pub use idm::IdmParams;
 use junction::{ConflictTable, Obb};
 use spawn::SpawnTable;
@@ -315,6 +316,20 @@ pub struct EgoState<'a> {
     pub hits: &'a [LaneHit],
 }
 
+impl<'a> EgoState<'a> {
+    /// The ego of body `fp`, at `speed_mps`, over lanes `hits`.
+    pub fn new(fp: &Footprint, speed_mps: f64, hits: &'a [LaneHit]) -> Self {
+        EgoState {
+            center: fp.center,
+            yaw_rad: fp.yaw_rad,
+            half_length_m: fp.half_length_m,
+            half_width_m: fp.half_width_m,
+            speed_mps,
+            hits,
+        }
+    }
+}
+
 /// Where the ego is on its route (for keeping spawns out of its way).
 #[derive(Debug, Clone, Copy)]
 pub struct EgoRoute<'a> {
@@ -508,30 +523,15 @@ impl Traffic {
                     continue;
                 }
             }
-            let n = &mut self.npcs[i];
-            n.active = true;
-            n.path[0] = lane;
-            n.path_len = 1;
-            n.path_start[0] = 0.0;
-            n.prev_lane = None;
-            n.s = s;
-            n.v = 0.0;
-            n.request_step = u32::MAX;
-            n.n_granted = 0;
-            n.stopped_s = 0.0;
-            n.seg = usize::MAX;
-            self.extend_path(map, i);
-            self.update_pose(map, i);
+            self.put(map, i, lane, s, 0.0);
             return;
         }
         self.stats.failed_spawns += 1;
     }
 
-    /// Puts NPC `i` at `s` on `lane` with speed `v_mps` (tests set up
-    /// scenes with it).
-    #[cfg(test)]
-    pub(crate) fn place(&mut self, map: &Map, i: usize, lane: LaneId, s: f64, v_mps: f64) {
-        self.release_all(i);
+    /// Puts NPC `i` (its reservations released) at `s` on `lane` with
+    /// speed `v_mps`, its path planned from there.
+    fn put(&mut self, map: &Map, i: usize, lane: LaneId, s: f64, v_mps: f64) {
         let n = &mut self.npcs[i];
         n.active = true;
         n.path[0] = lane;
@@ -544,6 +544,14 @@ impl Traffic {
         n.seg = usize::MAX;
         self.extend_path(map, i);
         self.update_pose(map, i);
+    }
+
+    /// Puts NPC `i` at `s` on `lane` with speed `v_mps` (tests set up
+    /// scenes with it).
+    #[cfg(test)]
+    pub(crate) fn place(&mut self, map: &Map, i: usize, lane: LaneId, s: f64, v_mps: f64) {
+        self.release_all(i);
+        self.put(map, i, lane, s, v_mps);
         self.write_bodies();
     }
 
