@@ -31,9 +31,11 @@ from coral.training.train import RunSpec, train
 
 SYSTEMS = ("coral", "e2e_ppo", "curla_ppo")
 #: Models exported besides one per system: CORAL with each bounded action
-#: distribution (ppo.action_dist), one on the steer/accel space.
+#: distribution (ppo.action_dist), one on the steer/accel space, one
+#: observing the stop line (100 values).
 VARIANTS = {"coral-beta-accel": {"ppo.action_dist": "beta", "ppo.action_space": "steer_accel"},
-            "coral-squashed": {"ppo.action_dist": "squashed_gaussian"}}
+            "coral-squashed": {"ppo.action_dist": "squashed_gaussian"},
+            "coral-stopline": {"train.stop_line_observation": True}}
 #: One PPO update of 4 x 64 steps: enough for VecNormalize statistics and
 #: weights that differ from their initialization.
 TINY = {"train.stage_eval_episodes": 0, "train.episode_step_limit": 60, "train.checkpoint_every_steps": 0,

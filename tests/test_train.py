@@ -83,6 +83,24 @@ def test_cli_refuses_to_overwrite_and_resumes_a_finished_run(run_dir: Path, caps
     assert "complete" in capsys.readouterr().err
 
 
+def test_a_run_recorded_before_a_config_key_existed_resumes(run_dir: Path, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    # config.json written by an older coral lacks the keys added since; they
+    # read as their defaults (the behaviour before they existed), so resuming
+    # with today's code is not a changed setting.
+    out = tmp_path / "old"
+    shutil.copytree(run_dir, out)
+    doc = json.loads((out / "config.json").read_text())
+    del doc["reward"]["route"]["waypoint_lookahead_m"], doc["train"]["stop_line_observation"]
+    (out / "config.json").write_text(json.dumps(doc))
+    assert main(["train", "--out", str(out), "--resume", "--quiet"]) == 0
+    assert "complete" in capsys.readouterr().err
+    # Setting such a key to anything but its default is a changed setting.
+    assert main(["train", "--out", str(out), "--resume", "--quiet", "--set",
+                 "reward.route.waypoint_lookahead_m=5"]) == 2
+    assert "reward.route.waypoint_lookahead_m" in capsys.readouterr().err
+
+
 def test_cli_bad_override_names_the_key(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["train", "--out", str(tmp_path / "x"), "--set", "ppo.learnin_rate=1"]) == 2
     assert "ppo.learnin_rate" in capsys.readouterr().err

@@ -295,6 +295,8 @@ TUNED = [
     ("coral-governor-redlight.toml", "coral-governor.toml", "train.red_light_end"),
     ("coral-redstop.toml", "coral.toml", "reward.safety.red_stop_decel_mps2"),
     ("coral-governor-redstop.toml", "coral-governor.toml", "reward.safety.red_stop_decel_mps2"),
+    ("coral-stopline.toml", "coral.toml", "train.stop_line_observation"),
+    ("coral-lookahead.toml", "coral.toml", "reward.route.waypoint_lookahead_m"),
 ]
 
 

@@ -4,7 +4,10 @@ for each, where the car came to rest for good (the last time its speed fell
 below 0.3 m/s): the light ahead and the distance to its stop line, whether
 it stands in a junction, its lateral offset and heading error, the route
 left, the nearest LiDAR return, and the mean throttle and brake while it
-stood.
+stood; and how it came there: its lateral offset when 10 m of route were
+left and its mean steering command from then on (a car that drove the last
+stretch in the neighbouring lane is about a lane width off at 10 m; one
+that swerved at the end is near 0 there).
 
     .venv/bin/python tools/stuck_episodes.py --model RUN --eval EVAL_DIR [--map-label Town05] [--n 20]
 
@@ -31,6 +34,7 @@ from coral.sim.quantities import QUANTITY
 from coral.systems.models import load_policy
 
 REST_MPS = 0.3
+END_M = 10.0
 LIGHTS = {0: "none", 1: "green", 2: "yellow", 3: "red"}
 
 
@@ -64,13 +68,17 @@ def main() -> None:
     n = len(eps)
     cfg = eval_config(None, policy.env_config)
     env = BatchEnv(world, n, json.dumps(cfg), seed=0, threads=1, episodes=eps)
-    lidar = ObservationLayout.for_bins(policy.lidar_bins or 0).streams.get("lidar")
+    lidar = ObservationLayout.for_env({**policy.env_config, "lidar": {"n_bins": policy.lidar_bins or 0}}).streams.get("lidar")
     names = ("speed", "light_state", "stop_line_distance", "in_junction", "lateral_deviation", "heading_error",
              "route_remaining", "in_stop_zone")
     col = {k: QUANTITY[k] for k in names}
     live = np.ones(n, dtype=bool)
     rest: list[dict[str, float] | None] = [None] * n
     acts: list[list[tuple[float, float]]] = [[] for _ in range(n)]
+    #: Lateral offset when the route left first fell below END_M, and the
+    #: steering commands from then on until the car came to rest.
+    lat_end: list[float | None] = [None] * n
+    steer_end: list[list[float]] = [[] for _ in range(n)]
     for _ in range(int(cfg.get("max_steps", 5000)) + 1):
         obs = policy.observer(env) if policy.observer is not None else env.obs()
         act = np.ascontiguousarray(policy(obs), dtype=np.float32)
@@ -79,6 +87,11 @@ def main() -> None:
         o = env.obs()
         for i in map(int, np.flatnonzero(live)):
             v = float(q[i, col["speed"]])
+            if float(q[i, col["route_remaining"]]) < END_M:
+                if lat_end[i] is None:
+                    lat_end[i] = float(q[i, col["lateral_deviation"]])
+                if rest[i] is None:
+                    steer_end[i].append(float(np.clip(act[i, 0], -1, 1)))
             if v >= REST_MPS:
                 rest[i] = None
                 acts[i] = []
@@ -94,12 +107,12 @@ def main() -> None:
             break
     print(f"{n} stuck episodes of {len(rows)} ({ev / label}), where the car came to rest for good:\n")
     print("| episode | light | stop line (m) | junction | e_lat (m) | heading (rad) | route left (m) | LiDAR min | "
-          "throttle | brake |")
-    print("|---:|:---|---:|:---|---:|---:|---:|---:|---:|---:|")
+          f"throttle | brake | e_lat {END_M:.0f} m before the end (m) | mean steer from there |")
+    print("|---:|:---|---:|:---|---:|---:|---:|---:|---:|---:|---:|---:|")
     kinds: Counter[str] = Counter()
-    for r, s, a in zip(stuck, rest, acts):
+    for r, s, a, le, se in zip(stuck, rest, acts, lat_end, steer_end):
         if s is None:
-            print(f"| {r['index']} | (did not come to rest in the replay) |||||||||")
+            print(f"| {r['index']} | (did not come to rest in the replay) |||||||||||")
             continue
         light = LIGHTS.get(int(s["light_state"]), "?")
         if light in ("red", "yellow") and 0 <= s["stop_line_distance"] < 25:
@@ -115,7 +128,8 @@ def main() -> None:
         brk = statistics.fmean(y for _, y in a) if a else float("nan")
         print(f"| {r['index']} | {light} | {s['stop_line_distance']:.1f} | {'yes' if s['in_junction'] > 0.5 else 'no'} "
               f"| {s['lateral_deviation']:.2f} | {s['heading_error']:.2f} | {s['route_remaining']:.0f} | "
-              f"{s.get('lidar_min', float('nan')):.3f} | {thr:.2f} | {brk:.2f} |")
+              f"{s.get('lidar_min', float('nan')):.3f} | {thr:.2f} | {brk:.2f} | "
+              f"{'-' if le is None else f'{le:.2f}'} | {statistics.fmean(se) if se else float('nan'):.2f} |")
     print("\n" + "; ".join(f"{k}: {v}" for k, v in kinds.most_common()))
 
 

@@ -96,6 +96,10 @@ class Mission:
 class RouteTerms:
     beta: list[float]
     lambda_heading: float
+    #: The beta_2 term's "angle to the next waypoint" aims at the route point
+    #: this far ahead (m; 0 = the next 2 m waypoint, the paper): the next
+    #: waypoint's angle swings towards 90 degrees as the car passes it.
+    waypoint_lookahead_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -177,6 +181,9 @@ class Train:
     #: Runs shorter than this (steps) skip the stage evaluations (0: every
     #: run evaluates); runs recorded before the key evaluated at any budget.
     stage_eval_min_steps: int = 0
+    #: CORAL observes a sixth rule value, the route distance to the next
+    #: light's stop line (false = the paper's five).
+    stop_line_observation: bool = False
 
 
 @dataclass(frozen=True)
@@ -333,6 +340,9 @@ def _validate(c: Config, src: str) -> None:
             raise bad(key, lst, f"need {N_STAGES} values, one per stage")
     if len(c.reward.route.beta) != 4:
         raise bad("reward.route.beta", c.reward.route.beta, "need 4 values")
+    la = c.reward.route.waypoint_lookahead_m
+    if not (math.isfinite(la) and 0 <= la <= 50):
+        raise bad("reward.route.waypoint_lookahead_m", la, "must be in [0, 50] m (0 = the next waypoint, the paper)")
     if c.reward.safety.v_min_mps <= 0 or min(c.reward.safety.v_base_mps) < c.reward.safety.v_min_mps:
         raise bad("reward.safety.v_base_mps", c.reward.safety.v_base_mps, "need v_base >= v_min > 0")
     a = c.reward.safety.red_stop_decel_mps2

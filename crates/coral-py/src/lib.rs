@@ -16,7 +16,7 @@ use coral_sim::batch::{BatchEnv, EpisodeSource};
 use coral_sim::camera::{Camera, CameraConfig, CLASS_NAMES};
 use coral_sim::config::{EnvConfig, StageParams, TerminationReason};
 use coral_sim::episode::{EpisodeSampler, EpisodeSpec};
-use coral_sim::layout::ObsLayout;
+use coral_sim::layout::{ObsLayout, ObsOptions};
 use coral_sim::quantities::{NAMES, N_QUANTITIES};
 use coral_sim::world::World;
 use errors::IntoPy;
@@ -604,12 +604,13 @@ fn termination_reasons() -> Vec<(u8, &'static str)> {
     TerminationReason::ALL.iter().map(|r| (*r as u8, r.name())).collect()
 }
 
-/// The observation layout for `n_lidar` bins: a list of field dicts (name,
-/// stream, offset, count, scale, lo, hi, unit, doc).
+/// The observation layout for `n_lidar` bins and the optional values (the
+/// env config's `observation` table): a list of field dicts (name, stream,
+/// offset, count, scale, lo, hi, unit, doc).
 #[pyfunction]
-#[pyo3(signature = (n_lidar = 64))]
-fn observation_layout<'py>(py: Python<'py>, n_lidar: usize) -> PyResult<Bound<'py, PyList>> {
-    let l = ObsLayout::new(n_lidar);
+#[pyo3(signature = (n_lidar = 64, stop_line_distance = false))]
+fn observation_layout<'py>(py: Python<'py>, n_lidar: usize, stop_line_distance: bool) -> PyResult<Bound<'py, PyList>> {
+    let l = ObsLayout::with_options(n_lidar, ObsOptions { stop_line_distance });
     let out = PyList::empty(py);
     let mut offset = 0;
     for f in &l.fields {

@@ -8,6 +8,7 @@ use crate::camera::CameraConfig;
 use crate::episode::SamplerConfig;
 use crate::error::{Result, SimError};
 use crate::lidar::LidarConfig;
+use crate::layout::ObsOptions;
 use crate::traffic::TrafficConfig;
 use crate::vehicle::VehicleParams;
 
@@ -147,6 +148,10 @@ impl StageParams {
     }
 }
 
+/// Longest accepted `waypoint_lookahead_m`: the observation's waypoints
+/// span 20 m; much beyond that the angle describes a later curve.
+pub const MAX_WAYPOINT_LOOKAHEAD_M: f64 = 50.0;
+
 /// Everything one environment needs besides its world.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -186,6 +191,13 @@ pub struct EnvConfig {
     pub camera: CameraConfig,
     /// Other vehicles (none by default: the paper's static world).
     pub traffic: TrafficConfig,
+    /// Observation values beyond the paper's (none by default).
+    pub observation: ObsOptions,
+    /// The `waypoint_angle` quantity (the reward's "angle to the next
+    /// waypoint") measures the route point this far ahead of the vehicle's
+    /// projection, m; 0 (the default, the paper) takes the next 2 m
+    /// waypoint, whose angle swings towards 90 degrees as the car passes it.
+    pub waypoint_lookahead_m: f64,
 }
 
 impl Default for EnvConfig {
@@ -207,6 +219,8 @@ impl Default for EnvConfig {
             sampler: SamplerConfig::default(),
             camera: CameraConfig::default(),
             traffic: TrafficConfig::default(),
+            observation: ObsOptions::default(),
+            waypoint_lookahead_m: 0.0,
         }
     }
 }
@@ -237,6 +251,13 @@ impl EnvConfig {
             if !(v.is_finite() && v > 0.0) {
                 return Err(SimError::config(f, v, "must be finite and > 0"));
             }
+        }
+        if !(self.waypoint_lookahead_m.is_finite() && (0.0..=MAX_WAYPOINT_LOOKAHEAD_M).contains(&self.waypoint_lookahead_m)) {
+            return Err(SimError::config(
+                "waypoint_lookahead_m",
+                self.waypoint_lookahead_m,
+                format!("must be in [0, {MAX_WAYPOINT_LOOKAHEAD_M}] m"),
+            ));
         }
         if self.eval_stuck_steps == 0 {
             return Err(SimError::config("eval_stuck_steps", 0, "must be >= 1"));

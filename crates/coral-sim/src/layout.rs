@@ -6,7 +6,7 @@
 //! section; 99 values at 64 LiDAR bins. Every entry is `raw / scale`, clipped
 //! to `[lo, hi]`.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// The four streams of the multi-stream policy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
@@ -84,7 +84,20 @@ const FIELDS_FIXED: [Field; 13] = [
 
 const FIELD_STOP_ZONE: Field = Field { name: "stop_zone", stream: Stream::Rules, count: 1, scale: 1.0, lo: 0.0, hi: 1.0, unit: "", doc: "1 while the light ahead is red and its stop line is within 20 m" };
 
-/// The layout for a given LiDAR bin count.
+const FIELD_STOP_LINE: Field = Field { name: "stop_line_distance", stream: Stream::Rules, count: 1, scale: scale::LIGHT_M, lo: 0.0, hi: 1.0, unit: "m", doc: "distance along the route to the next light's stop line (1 when none within 50 m); an opt-in rule value, not the paper's" };
+
+/// Observation values beyond the paper's, each off by default (the paper's
+/// 99 values at 64 bins).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObsOptions {
+    /// A sixth rule value: the route distance to the next light's stop line.
+    /// The paper's light distance runs to the trigger region, so it reads 0
+    /// over the last metres before the line, where a stop is decided.
+    pub stop_line_distance: bool,
+}
+
+/// The layout for a given LiDAR bin count and options.
 #[derive(Debug, Clone, Serialize)]
 pub struct ObsLayout {
     pub fields: Vec<Field>,
@@ -92,9 +105,17 @@ pub struct ObsLayout {
 }
 
 impl ObsLayout {
+    /// The paper's layout.
     pub fn new(n_lidar: usize) -> ObsLayout {
+        ObsLayout::with_options(n_lidar, ObsOptions::default())
+    }
+
+    pub fn with_options(n_lidar: usize, opts: ObsOptions) -> ObsLayout {
         let mut fields: Vec<Field> = FIELDS_FIXED.to_vec();
         fields.push(FIELD_STOP_ZONE);
+        if opts.stop_line_distance {
+            fields.push(FIELD_STOP_LINE);
+        }
         fields.push(Field {
             name: "lidar",
             stream: Stream::Lidar,
@@ -153,7 +174,9 @@ impl ObsLayout {
     }
 }
 
-/// Offsets used by the writer, fixed by the table above.
+/// Offsets used by the writer, fixed by the table above (the LiDAR's is
+/// the paper layout's; optional rule values sit between the stop zone and
+/// the LiDAR: [`lidar_offset`]).
 pub(crate) mod off {
     pub const SPEED: usize = 0;
     pub const STEER: usize = 1;
@@ -172,6 +195,13 @@ pub(crate) mod off {
     pub const LIGHT_DIST: usize = 33;
     pub const STOP_ZONE: usize = 34;
     pub const LIDAR: usize = 35;
+    /// The optional stop-line distance, when on.
+    pub const STOP_LINE: usize = 35;
+}
+
+/// Where the LiDAR bins start under `opts`.
+pub(crate) fn lidar_offset(opts: ObsOptions) -> usize {
+    off::LIDAR + opts.stop_line_distance as usize
 }
 
 #[cfg(test)]
@@ -205,5 +235,18 @@ mod tests {
         }
         assert_eq!(off::YELLOW, off::RED + 1);
         assert_eq!(off::GREEN, off::RED + 2);
+    }
+
+    #[test]
+    fn stop_line_option_is_a_sixth_rule_value() {
+        let opts = ObsOptions { stop_line_distance: true };
+        let l = ObsLayout::with_options(64, opts);
+        assert_eq!(l.dim(), 100);
+        assert_eq!(l.stream_range(Stream::Rules), (30, 36));
+        assert_eq!(l.stream_range(Stream::Lidar), (36, 100));
+        assert_eq!(l.offset("stop_line_distance"), Some(off::STOP_LINE));
+        assert_eq!(l.offset("lidar"), Some(lidar_offset(opts)));
+        assert_eq!(lidar_offset(ObsOptions::default()), off::LIDAR);
+        assert_eq!(ObsLayout::new(64).offset("stop_line_distance"), None);
     }
 }

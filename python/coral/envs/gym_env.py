@@ -78,11 +78,6 @@ def _config_json(config: Mapping[str, Any] | str | None) -> str:
     return json.dumps(dict(config))
 
 
-def _lidar_bins(config_json: str) -> int:
-    lidar = json.loads(config_json).get("lidar", {})
-    return int(lidar.get("n_bins", 64)) if isinstance(lidar, dict) else 64
-
-
 
 @dataclass
 class Built:
@@ -113,7 +108,7 @@ def build(owner: object, n_envs: int, reward_fn: RewardArg, world: World | None,
         view = LiveView(w, cfg, n_envs, size_px=render_size_px)
         for i in range(n_envs):
             view.start(sim, i)
-    return Built(w, sim, ObservationLayout.for_bins(_lidar_bins(cfg)), claim_reward(reward_fn, owner), view)
+    return Built(w, sim, ObservationLayout.for_env(json.loads(cfg)), claim_reward(reward_fn, owner), view)
 
 
 class CoralEnv(gym.Env[npt.NDArray[Any], npt.NDArray[Any]]):

@@ -501,7 +501,7 @@ class LiveView:
         self.vehicle = {**full["vehicle"], **dict(cfg.get("vehicle", {}))}
         self.goal_radius_m = float(cfg.get("goal_radius_m", full["goal_radius_m"]))
         n_bins = int(self.lidar["n_bins"])
-        self.lidar_slice = ObservationLayout.for_bins(n_bins).stream("lidar") if n_bins > 0 else slice(0, 0)
+        self.lidar_slice = ObservationLayout.for_env(cfg).stream("lidar") if n_bins > 0 else slice(0, 0)
         self.world_name = world.name
         self.painter = Painter(world)
         self.size_px = size_px

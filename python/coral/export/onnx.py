@@ -98,7 +98,7 @@ def _metadata(policy: Any, model_dir: Path, bins: int) -> dict[str, Any]:
     from coral.common.atomic import file_sha256
     from coral.systems.models import MODEL_FILE
 
-    layout = ObservationLayout.for_bins(bins)
+    layout = ObservationLayout.for_env({**policy.env_config, "lidar": {"n_bins": bins}})
     obs_ = policy.observer
     inputs: list[dict[str, Any]] = []
     camera = None

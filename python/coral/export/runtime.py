@@ -82,7 +82,6 @@ class OnnxPolicy:
 
     def __init__(self, path: str | Path, threads: int = 1) -> None:
         ort = require("onnxruntime")
-        from coral._sim import observation_layout
         from coral.systems import REGISTRY, AuxScales, CameraSystem, LatentObserver, Observer
         from coral.sim.layout import ObservationLayout
 
@@ -116,10 +115,11 @@ class OnnxPolicy:
         bins = _meta_value(p, meta, "coral.lidar_bins", int)
         self.lidar_bins: int | None = bins
         layout = _meta_value(p, meta, "coral.observation_layout", dict)
-        if layout.get("simulator") != list(observation_layout(bins)):
-            raise OnnxPolicyError(f"{p}: metadata 'coral.observation_layout' differs from this simulator's "
-                                  f"observation layout for {bins} LiDAR bins (coral.observation_layout({bins}))")
         self.env_config: dict[str, Any] = _meta_value(p, meta, "coral.env_config", dict)
+        if layout.get("simulator") != list(ObservationLayout.for_env({**self.env_config, "lidar": {"n_bins": bins}}).fields):
+            raise OnnxPolicyError(f"{p}: metadata 'coral.observation_layout' differs from this simulator's "
+                                  f"observation layout for {bins} LiDAR bins and the observation options of "
+                                  f"'coral.env_config' (coral.ObservationLayout.for_env)")
         box = _meta_value(p, meta, "coral.action_box", dict)
         if box.get("names") != list(ACTION_NAMES) or len(box.get("low") or []) != 3 or len(box.get("high") or []) != 3:
             raise OnnxPolicyError(f"{p}: metadata 'coral.action_box' must give names {list(ACTION_NAMES)} and three "

@@ -4,7 +4,7 @@ action box, as the simulator defines them (``crates/coral-sim/src/layout.rs``)."
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -25,7 +25,18 @@ class ObservationLayout:
 
     @classmethod
     def for_bins(cls, n_lidar: int) -> ObservationLayout:
+        """The paper's layout at ``n_lidar`` bins."""
         return cls(n_lidar, tuple(observation_layout(n_lidar)))
+
+    @classmethod
+    def for_env(cls, env_config: Mapping[str, Any]) -> ObservationLayout:
+        """The layout of an env built with ``env_config``: its LiDAR bins
+        (default 64) and its ``observation`` options (the simulator refuses
+        unknown ones when the env is built)."""
+        lidar = env_config.get("lidar") or {}
+        opts = env_config.get("observation") or {}
+        n = int(lidar.get("n_bins", 64))
+        return cls(n, tuple(observation_layout(n, stop_line_distance=bool(opts.get("stop_line_distance", False)))))
 
     @property
     def dim(self) -> int:

@@ -34,14 +34,19 @@ class CoralSystem(System):
     display_name = "CORAL"
 
     def env_config(self, cfg: Config) -> dict[str, Any]:
-        """The speed-limit episode end or the speed governor, where a tuned
-        config turns them on (the paper's config adds nothing)."""
+        """The speed-limit episode end, the speed governor, the stop-line
+        observation and the waypoint lookahead, where a tuned config turns
+        them on (the paper's config adds nothing)."""
         t = cfg.train
         out: dict[str, Any] = {}
         if t.overspeed_end_mps > 0:
             out["overspeed_mps"] = t.overspeed_end_mps
         if t.speed_governor_mps > 0:
             out["vehicle"] = {"max_speed_mps": t.speed_governor_mps}
+        if t.stop_line_observation:
+            out["observation"] = {"stop_line_distance": True}
+        if cfg.reward.route.waypoint_lookahead_m > 0:
+            out["waypoint_lookahead_m"] = cfg.reward.route.waypoint_lookahead_m
         return out
 
     def red_light_end(self, cfg: Config) -> bool:

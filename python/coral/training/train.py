@@ -125,7 +125,10 @@ def check_resume(out: Path, run: RunSpec, cfg: Config, total: int, n_envs: int) 
                               f"run takes its settings from the run (leave {flags[key]} out)")
     stored = out / "config.json"
     if stored.is_file():
-        diff = _config_diff(recorded_config(stored), as_dict(cfg))
+        # Keys added after the run was recorded read as their defaults, the
+        # behaviour from before they existed (config_from_dict fills them).
+        was = as_dict(config_from_dict(recorded_config(stored), str(stored)))
+        diff = _config_diff(was, as_dict(cfg))
         if diff is not None:
             raise ConfigError(f"{out}: --resume with a config that differs from the run's at {diff!r} "
                               f"({stored}); a resumed run takes its config from the run (leave --config and --set out)")

@@ -36,7 +36,7 @@ def record_episode(world: World, spec: str, policy: Policy, *, stage: Mapping[st
     lidar_cfg = {**full["lidar"], **dict(cfg.get("lidar", {}))}
     env = BatchEnv(world, 1, json.dumps(cfg), seed=seed, threads=1, episodes=[spec])
     n_bins = int(lidar_cfg["n_bins"])
-    lidar = ObservationLayout.for_bins(n_bins).stream("lidar") if n_bins > 0 else slice(0, 0)
+    lidar = ObservationLayout.for_env(cfg).stream("lidar") if n_bins > 0 else slice(0, 0)
     rng = RandomPolicy(seed) if policy == "random" else None
     doc = json.loads(spec)
     route = _arr([(w["x"], w["y"]) for w in doc["route"]["waypoints"]])

@@ -14,7 +14,7 @@ use crate::config::{EnvConfig, StageParams, TerminationReason};
 use crate::episode::EpisodeSpec;
 use crate::error::Result;
 use crate::geom::{to_local, wrap_angle, Projection, Vec2};
-use crate::layout::{off, scale, N_WAYPOINTS};
+use crate::layout::{self, off, scale, N_WAYPOINTS};
 use crate::lidar::Lidar;
 use crate::map::{LaneHit, LaneId, LaneType, LightState};
 use crate::quantities::{Q, N_QUANTITIES};
@@ -212,7 +212,7 @@ impl Env {
 
     /// Dimension of the observation row.
     pub fn obs_dim(&self) -> usize {
-        off::LIDAR + self.cfg.lidar.n_bins
+        layout::lidar_offset(self.cfg.observation) + self.cfg.lidar.n_bins
     }
 
     /// Sets the curriculum stage's parameters for episodes from now on
@@ -332,8 +332,13 @@ impl Env {
         let seg_wp = &wps[proj.segment.min(wps.len() - 1)];
         let route_lane = map.lane(seg_wp.lane);
         let lane_width = route_lane.width_at(seg_wp.s_lane_m);
-        let next_wp = &wps[route.next_waypoint(proj.s).min(wps.len() - 1)];
-        let to_wp = to_local(&Vec2::new(next_wp.x, next_wp.y), &p, st.yaw_rad);
+        let aim = if self.cfg.waypoint_lookahead_m > 0.0 {
+            route.polyline().point_at(proj.s + self.cfg.waypoint_lookahead_m)
+        } else {
+            let next_wp = &wps[route.next_waypoint(proj.s).min(wps.len() - 1)];
+            Vec2::new(next_wp.x, next_wp.y)
+        };
+        let to_wp = to_local(&aim, &p, st.yaw_rad);
         let wp_angle = to_wp.y.atan2(to_wp.x);
 
         // What lies under the vehicle centre.
@@ -678,10 +683,17 @@ impl Env {
         obs[off::GREEN] = green;
         obs[off::LIGHT_DIST] = dist;
         obs[off::STOP_ZONE] = zone;
+        if self.cfg.observation.stop_line_distance {
+            obs[off::STOP_LINE] = match self.light_ahead() {
+                Some((_, d_stop, _)) => clip(d_stop / scale::LIGHT_M, 0.0, 1.0),
+                None => 1.0,
+            };
+        }
 
         if self.cfg.lidar.n_bins > 0 {
             let fp_yaw = st.yaw_rad;
-            self.lidar.scan_with_agents(&self.world.scene, self.traffic.bodies(), p, fp_yaw, &mut obs[off::LIDAR..])?;
+            let lidar_off = layout::lidar_offset(self.cfg.observation);
+            self.lidar.scan_with_agents(&self.world.scene, self.traffic.bodies(), p, fp_yaw, &mut obs[lidar_off..])?;
         }
         Ok(())
     }

@@ -583,3 +583,75 @@ fn hitting_a_static_obstacle_is_a_static_collision_and_no_agent_is_ahead() {
     assert_eq!(r.q(Q::CollisionKind), CollisionKind::Static as u8 as f32);
     assert_eq!(r.env.summary().unwrap().collision_kind, Some(CollisionKind::Static));
 }
+
+#[test]
+fn the_stop_line_option_shows_the_distance_to_the_line_where_the_paper_value_reads_zero() {
+    let mut cfg = EnvConfig::default();
+    cfg.observation.stop_line_distance = true;
+    let (mut r, _) = red_light_run_with(cfg, 6.0, false, 1);
+    assert_eq!(r.obs.len(), 100, "one rule value more than the paper's 99");
+    let (mut inside_trigger, mut checked) = (0, 0);
+    for _ in 0..400 {
+        let d = r.q(Q::StopLineDistance) as f64;
+        if d >= 0.0 && d < 50.0 {
+            assert!((r.obs[off::STOP_LINE] as f64 - d / 50.0).abs() < 1e-4, "stop line value at {d} m");
+            checked += 1;
+            if r.obs[off::LIGHT_DIST] == 0.0 && d > 0.5 {
+                inside_trigger += 1;
+            }
+        }
+        if r.step(0.0, cruise(&r, 6.0), 0.0).is_some() {
+            break;
+        }
+    }
+    assert!(checked > 50, "the approach was observed ({checked} steps)");
+    assert!(inside_trigger > 5, "the paper's light distance is 0 while the stop line is still metres away");
+    // The LiDAR moved one place on: still all free on this empty map.
+    assert!(r.obs[crate::layout::lidar_offset(r.env.config().observation)..].iter().all(|&b| b == 1.0));
+    assert_eq!(r.obs.len() - crate::layout::lidar_offset(r.env.config().observation), 64);
+}
+
+#[test]
+fn without_a_light_ahead_the_stop_line_value_is_one() {
+    let w = world(test_maps::straight_road(200.0, 1), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(150.0, -1.75), 0.0, 0.0, vec![]);
+    let mut cfg = EnvConfig::default();
+    cfg.observation.stop_line_distance = true;
+    let r = Run::new(&w, cfg, ep);
+    assert_eq!(r.obs[off::STOP_LINE], 1.0);
+}
+
+#[test]
+fn a_waypoint_lookahead_keeps_the_angle_small_while_the_next_waypoint_swings() {
+    // On a straight lane, 0.5 m left of the centre: the next 2 m waypoint
+    // passes beside the car, so its angle swings up to 90 degrees; a point
+    // 5 m ahead stays within atan(0.5 / 3) of straight ahead.
+    let w = world(test_maps::straight_road(200.0, 1), vec![]);
+    let run = |lookahead: f64| {
+        let ep = episode(&w, Vec2::new(20.0, -1.25), Vec2::new(150.0, -1.25), 0.0, 0.0, vec![]);
+        let mut ep2 = ep.clone();
+        ep2.start.y -= 0.5; // start beside the route, parallel to it
+        let mut cfg = EnvConfig::default();
+        cfg.waypoint_lookahead_m = lookahead;
+        let mut r = Run::new(&w, cfg, ep2);
+        let mut worst: f64 = 0.0;
+        for _ in 0..60 {
+            r.step(0.0, cruise(&r, 4.0), 0.0);
+            worst = worst.max((r.q(Q::WaypointAngle) as f64).abs());
+        }
+        worst
+    };
+    let next = run(0.0);
+    let ahead = run(5.0);
+    assert!(next > 0.5, "the paper's next waypoint swings ({next} rad)");
+    assert!(ahead < (0.5f64 / 2.9).atan() + 0.02, "5 m ahead stays small ({ahead} rad)");
+}
+
+#[test]
+fn a_waypoint_lookahead_outside_its_range_is_refused_by_name() {
+    for bad in [-1.0, f64::NAN, 80.0] {
+        let cfg = EnvConfig { waypoint_lookahead_m: bad, ..EnvConfig::default() };
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("waypoint_lookahead_m"), "{err}");
+    }
+}
