@@ -141,11 +141,12 @@ struct Slot {
 }
 
 impl Slot {
-    /// Renders the env's current view into `frame` (no-op without a camera).
+    /// Renders the env's current view, its traffic included, into `frame`
+    /// (no-op without a camera).
     fn render(&mut self, frame: &mut [u8]) -> Result<()> {
         if let Some(cam) = &mut self.camera {
             let st = self.env.vehicle().state();
-            cam.render(self.env.world(), st.position, st.yaw_rad, frame)?;
+            cam.render_with_agents(self.env.world(), self.env.traffic().bodies(), st.position, st.yaw_rad, frame)?;
         }
         Ok(())
     }

@@ -1,8 +1,10 @@
 //! `Camera::render` must not allocate in steady state: a counting global
-//! allocator (this test binary only) checks it over many frames.
+//! allocator (this test binary only) checks it over many frames, with and
+//! without agents in view.
 
-use coral_sim::camera::{Camera, CameraConfig};
-use coral_sim::geom::Vec2;
+use coral_sim::camera::{Camera, CameraConfig, SemanticClass};
+use coral_sim::geom::{heading_vec, Vec2};
+use coral_sim::traffic::{AgentBody, AgentKind, VEHICLE_HEIGHT_M};
 use coral_sim::world::World;
 
 mod common;
@@ -38,4 +40,35 @@ fn render_does_not_allocate() {
     let after = common::allocations();
     assert!(buildings > 0);
     assert_eq!(after - before, 0, "render allocated {} times in 1000 frames", after - before);
+
+    // With agents: an NPC 12 m ahead of every pose and one 30 m ahead, so
+    // that each frame sees some (and the hit lists grow with them).
+    let agents: Vec<AgentBody> = poses
+        .iter()
+        .flat_map(|&(p, yaw)| {
+            [12.0, 30.0].map(|d| AgentBody {
+                kind: AgentKind::Vehicle,
+                center: p + heading_vec(yaw) * d,
+                yaw_rad: yaw,
+                dir: heading_vec(yaw),
+                half_length_m: 2.4,
+                half_width_m: 1.05,
+                height_m: VEHICLE_HEIGHT_M,
+                speed_mps: 0.0,
+            })
+        })
+        .collect();
+    for &(p, yaw) in &poses {
+        cam.render_with_agents(&world, &agents, p, yaw, &mut frame).unwrap();
+    }
+    let before = common::allocations();
+    let mut vehicles = 0usize;
+    for k in 0..1000 {
+        let (p, yaw) = poses[k % poses.len()];
+        cam.render_with_agents(&world, &agents, p, yaw, &mut frame).unwrap();
+        vehicles += frame.iter().filter(|&&c| c == SemanticClass::Vehicle as u8).count();
+    }
+    let after = common::allocations();
+    assert!(vehicles > 0);
+    assert_eq!(after - before, 0, "render_with_agents allocated {} times in 1000 frames", after - before);
 }

@@ -3,12 +3,15 @@
 //! that existed before traffic, over 300 autopilot steps of 13 envs) is
 //! pinned to the value the simulator produced before traffic was added
 //! (commit 8d9629d), and the same run with an explicit zero-density traffic
-//! table is bit-identical to it.
+//! table is bit-identical to it. The semantic camera's frames of a static
+//! run are pinned the same way (to commit b4f0b7d, before the camera drew
+//! agents).
 
 use std::sync::Arc;
 
 use coral_sim::agents::AutopilotParams;
 use coral_sim::batch::{BatchEnv, EpisodeSource};
+use coral_sim::camera::CameraConfig;
 use coral_sim::config::EnvConfig;
 use coral_sim::quantities::NAMES;
 use coral_sim::world::World;
@@ -83,3 +86,53 @@ fn static_run_is_unchanged() {
 
 /// Printed by `static_run_is_unchanged` on commit 8d9629d.
 const PINNED: u64 = 0xa21d_2b7f_d949_4f9f;
+
+/// FNV-1a over every camera frame (and terminal frame where an episode
+/// ended) of 200 autopilot steps of 6 envs with the default camera.
+fn camera_fingerprint(cfg: EnvConfig) -> u64 {
+    let w = Arc::new(World::town("grid", 0).unwrap());
+    let mut c = cfg;
+    c.stage.d_min_m = 40.0;
+    c.stage.d_max_m = 70.0;
+    c.camera = CameraConfig { enabled: true, ..Default::default() };
+    let n = 6;
+    let mut b = BatchEnv::new(w, c, n, 1, EpisodeSource::Sampled { base_seed: 5 }).unwrap();
+    b.reset(None).unwrap();
+    let mut h = 0xCBF2_9CE4_8422_2325u64;
+    let mut eat = |bytes: &[u8]| {
+        for &byte in bytes {
+            h = (h ^ byte as u64).wrapping_mul(0x0100_0000_01B3);
+        }
+    };
+    eat(b.camera().unwrap());
+    let fl = b.camera().unwrap().len() / n;
+    let mut acts = vec![0.0f32; 3 * n];
+    let mut ended = 0;
+    for _ in 0..200 {
+        b.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
+        b.step(&acts).unwrap();
+        eat(b.camera().unwrap());
+        for i in 0..n {
+            if b.done()[i] != 0 {
+                ended += 1;
+                eat(&b.terminal_camera().unwrap()[i * fl..(i + 1) * fl]);
+            }
+        }
+    }
+    assert!(ended > 0, "some episodes ended");
+    h
+}
+
+#[test]
+fn static_camera_is_unchanged() {
+    let before = camera_fingerprint(EnvConfig::default());
+    eprintln!("static camera fingerprint: {before:#018x}");
+    assert_eq!(before, PINNED_CAMERA, "the static camera frames changed");
+    // The check can fail: traffic puts vehicles in the frames.
+    let mut c = EnvConfig::default();
+    c.traffic.vehicles_per_km = 20.0;
+    assert_ne!(camera_fingerprint(c), PINNED_CAMERA);
+}
+
+/// Printed by `static_camera_is_unchanged` on commit b4f0b7d.
+const PINNED_CAMERA: u64 = 0x65d8_6ef6_5b3d_46d4;

@@ -1,11 +1,12 @@
 //! Semantic front camera: a pinhole camera on the ego vehicle rendering one
-//! class id ([`SemanticClass`]) per pixel from the map and the static scene.
+//! class id ([`SemanticClass`]) per pixel from the map, the static scene and
+//! the other road users ([`crate::traffic`]).
 //!
 //! # Model
 //!
-//! The world is flat ground plus the scene's obstacles, each a convex
-//! footprint extruded from the ground to its `height_m` (curbs are not
-//! drawn: at 0.15 m they are part of the ground). The camera sits
+//! The world is flat ground plus the scene's obstacles and the agents'
+//! bodies, each a convex footprint extruded from the ground to its
+//! `height_m` (curbs are not drawn: at 0.15 m they are part of the ground). The camera sits
 //! `mount_forward_m` ahead of the vehicle's body centre along its heading,
 //! `mount_height_m` above the ground, pitched by `pitch_deg` (CARLA's sign:
 //! positive looks up), no roll. Pixels are square; the horizontal field of
@@ -33,6 +34,13 @@
 //!   obstacle does not hide the top of a tall far one; once the column is
 //!   covered from the top row down to a hit's foot, everything farther is
 //!   hidden and the column is done.
+//! * **Agents** ([`crate::traffic::AgentBody`], [`Camera::render_with_agents`])
+//!   are drawn exactly like obstacles, with the class of their kind
+//!   ([`SemanticClass::of_agent`]): their column hits join the obstacles'
+//!   in the same per-column depth order, so a building hides an NPC behind
+//!   it and an NPC hides the building behind it. They are few (tens per
+//!   env), so a distance cull replaces the BVH query. Ties in depth go to
+//!   the obstacle (agent ids follow the obstacle ids).
 //! * **Range.** `max_range_m` is a far plane: ground and obstacle points
 //!   more than `max_range_m` ahead of the camera (horizontal distance along
 //!   the heading, so that a whole image row is in or out) are not drawn and
@@ -53,7 +61,7 @@
 //! # Cost
 //!
 //! No allocation per frame once the per-column hit lists have grown to the
-//! scene's density (`tests/camera_no_alloc.rs`). `benches/camera.rs` on the
+//! scene's (and the traffic's) density (`tests/camera_no_alloc.rs`). `benches/camera.rs` on the
 //! 2-core development machine: 42 us per 160 x 80 frame on the default
 //! town, 59 us on Town05, about half of it ground lookups; a batch step of
 //! 64 envs with the camera 2.5 ms (26,000 frames/s). With the camera off,
@@ -67,7 +75,8 @@ mod tests;
 use serde::{Deserialize, Serialize};
 
 use crate::geom::{heading_vec, left_normal, Vec2};
-use crate::scene::{ObstacleClass, ObstacleShape};
+use crate::scene::{Geom, ObstacleClass, ObstacleShape, Seen};
+use crate::traffic::{AgentBody, AgentKind};
 use crate::world::World;
 use crate::{Result, SimError};
 
@@ -96,7 +105,7 @@ pub enum SemanticClass {
     Pole = 8,
     /// Trees.
     Vegetation = 9,
-    /// Parked vehicles.
+    /// Parked vehicles and NPC vehicles ([`AgentKind::Vehicle`]).
     Vehicle = 10,
 }
 
@@ -134,6 +143,15 @@ impl SemanticClass {
             ObstacleClass::Tree => Some(SemanticClass::Vegetation),
             ObstacleClass::ParkedVehicle => Some(SemanticClass::Vehicle),
             ObstacleClass::Curb => None,
+        }
+    }
+
+    /// The class an agent is drawn with. Exhaustive on purpose: a new agent
+    /// kind (pedestrians) must choose its class here, and a class is added
+    /// with the kind that draws it.
+    pub fn of_agent(k: AgentKind) -> SemanticClass {
+        match k {
+            AgentKind::Vehicle => SemanticClass::Vehicle,
         }
     }
 }
@@ -344,8 +362,22 @@ impl Camera {
     }
 
     /// Renders the view of a vehicle whose body centre is at `position` with
-    /// heading `yaw_rad` into `out` (`height x width` class ids, row-major).
+    /// heading `yaw_rad` into `out` (`height x width` class ids, row-major),
+    /// in the static world (no agents).
     pub fn render(&mut self, world: &World, position: Vec2, yaw_rad: f64, out: &mut [u8]) -> Result<()> {
+        self.render_with_agents(world, &[], position, yaw_rad, out)
+    }
+
+    /// [`Camera::render`] with the other road users `agents` drawn too (the
+    /// ego's own body is not among them).
+    pub fn render_with_agents(
+        &mut self,
+        world: &World,
+        agents: &[AgentBody],
+        position: Vec2,
+        yaw_rad: f64,
+        out: &mut [u8],
+    ) -> Result<()> {
         if out.len() != self.w * self.h {
             return Err(SimError::input(format!(
                 "camera buffer has {} bytes, expected {} ({} x {})",
@@ -365,7 +397,7 @@ impl Camera {
         let left = left_normal(&fwd);
         let cam = position + fwd * self.cfg.mount_forward_m;
         out.fill(UNSET);
-        self.draw_obstacles(world, cam, fwd, left, out);
+        self.draw_obstacles(world, agents, cam, fwd, left, out);
         self.draw_ground(world, cam, fwd, left, out);
         Ok(())
     }
@@ -416,8 +448,8 @@ impl Camera {
         }
     }
 
-    /// Paints every obstacle pixel; leaves the others [`UNSET`].
-    fn draw_obstacles(&mut self, world: &World, cam: Vec2, fwd: Vec2, left: Vec2, out: &mut [u8]) {
+    /// Paints every obstacle and agent pixel; leaves the others [`UNSET`].
+    fn draw_obstacles(&mut self, world: &World, agents: &[AgentBody], cam: Vec2, fwd: Vec2, left: Vec2, out: &mut [u8]) {
         let scene = &world.scene;
         let range = self.cfg.max_range_m;
         let far = cam + fwd * range;
@@ -435,9 +467,8 @@ impl Camera {
             let q = p - cam;
             (q.dot(&fwd), q.dot(&left))
         };
-        let wf = self.f * self.cos_p;
-        let cx = self.w as f64 / 2.0;
-        for &id in &self.candidates {
+        for k in 0..self.candidates.len() {
+            let id = self.candidates[k];
             let o = &scene.obstacles()[id as usize];
             let Some(class) = SemanticClass::of_obstacle(o.class) else { continue };
             // Bearing range of a conservative outline in front of the camera.
@@ -461,24 +492,21 @@ impl Camera {
                     }
                 }
             }
-            let Some((s_min, s_max, x_min)) = span.finish() else { continue };
-            if x_min > range {
+            self.add_hits(&span, scene.geom(id).seen_from(cam), scene.height(id), id, class);
+        }
+        // Agent ids follow the obstacles' (the depth sort's tie-break).
+        let first_agent = scene.obstacles().len() as u32;
+        for (k, a) in agents.iter().enumerate() {
+            let reach = range + a.half_length_m.hypot(a.half_width_m);
+            if (a.center - cam).norm_squared() > reach * reach {
                 continue;
             }
-            // Columns whose pixel-centre bearing lies in [s_min, s_max].
-            let u0 = (cx - s_max * wf - 0.5).ceil().max(0.0);
-            let u1 = (cx - s_min * wf - 0.5).floor().min(self.w as f64 - 1.0);
-            if u1 < u0 {
-                continue;
-            }
-            let seen = scene.geom(id).seen_from(cam);
-            let height_m = scene.height(id);
-            for u in u0 as usize..=u1 as usize {
-                let cf = self.col_dir[u].0;
-                if let Some(t) = seen.ray(self.world_dirs[u], range / cf) {
-                    self.col_hits[u].push(Hit { x_m: t * cf, height_m, id, class: class as u8 });
-                }
-            }
+            let (u, w) = (a.dir * a.half_length_m, left_normal(&a.dir) * a.half_width_m);
+            let c = a.center;
+            let mut span = SlopeSpan::new();
+            span.outline(&[to_cam(c + u + w), to_cam(c - u + w), to_cam(c - u - w), to_cam(c + u - w)]);
+            let geom = Geom::Rect { c, u: a.dir, hl: a.half_length_m, hw: a.half_width_m };
+            self.add_hits(&span, geom.seen_from(cam), a.height_m, first_agent + k as u32, SemanticClass::of_agent(a.kind));
         }
         for u in 0..self.w {
             let mut hits = std::mem::take(&mut self.col_hits[u]);
@@ -505,6 +533,30 @@ impl Camera {
                 }
             }
             self.col_hits[u] = hits;
+        }
+    }
+
+    /// Casts the rays of the columns a footprint's bearing span `span` may
+    /// cover against its exact shape `seen` and records the hits.
+    fn add_hits(&mut self, span: &SlopeSpan, seen: Seen<'_>, height_m: f64, id: u32, class: SemanticClass) {
+        let range = self.cfg.max_range_m;
+        let Some((s_min, s_max, x_min)) = span.finish() else { return };
+        if x_min > range {
+            return;
+        }
+        let wf = self.f * self.cos_p;
+        let cx = self.w as f64 / 2.0;
+        // Columns whose pixel-centre bearing lies in [s_min, s_max].
+        let u0 = (cx - s_max * wf - 0.5).ceil().max(0.0);
+        let u1 = (cx - s_min * wf - 0.5).floor().min(self.w as f64 - 1.0);
+        if u1 < u0 {
+            return;
+        }
+        for u in u0 as usize..=u1 as usize {
+            let cf = self.col_dir[u].0;
+            if let Some(t) = seen.ray(self.world_dirs[u], range / cf) {
+                self.col_hits[u].push(Hit { x_m: t * cf, height_m, id, class: class as u8 });
+            }
         }
     }
 

@@ -12,6 +12,7 @@ use crate::config::EnvConfig;
 use crate::map::tests::two_way_road;
 use crate::map::{Map, Surface};
 use crate::scene::Obstacle;
+use crate::traffic::{AgentBody, AgentKind, VEHICLE_HEIGHT_M};
 
 const ROAD: u8 = SemanticClass::Road as u8;
 const MARK: u8 = SemanticClass::LaneMarking as u8;
@@ -20,6 +21,7 @@ const TERRAIN: u8 = SemanticClass::Terrain as u8;
 const SKY: u8 = SemanticClass::Sky as u8;
 const BUILDING: u8 = SemanticClass::Building as u8;
 const POLE: u8 = SemanticClass::Pole as u8;
+const VEHICLE: u8 = SemanticClass::Vehicle as u8;
 
 const F: f64 = 80.0;
 const CX: f64 = 80.0;
@@ -200,6 +202,95 @@ fn an_obstacle_ahead_covers_the_expected_pixels() {
     // Off the road: terrain below the horizon around it, sky above.
     assert_eq!(px(47, 80), TERRAIN);
     assert_eq!(px(30, 80), SKY);
+}
+
+/// An NPC car of the default ego's size (4.8 m x 2.1 m, 1.5 m high).
+fn npc(x: f64, y: f64, yaw: f64) -> AgentBody {
+    AgentBody {
+        kind: AgentKind::Vehicle,
+        center: Vec2::new(x, y),
+        yaw_rad: yaw,
+        dir: heading_vec(yaw),
+        half_length_m: 2.4,
+        half_width_m: 1.05,
+        height_m: VEHICLE_HEIGHT_M,
+        speed_mps: 0.0,
+    }
+}
+
+fn render_agents(w: &World, agents: &[AgentBody], x: f64, y: f64, yaw: f64) -> Vec<u8> {
+    let mut c = cam();
+    let mut out = vec![0u8; c.width() * c.height()];
+    c.render_with_agents(w, agents, Vec2::new(x, y), yaw, &mut out).unwrap();
+    out
+}
+
+#[test]
+fn agent_kinds_have_classes() {
+    assert_eq!(SemanticClass::of_agent(AgentKind::Vehicle), SemanticClass::Vehicle);
+}
+
+#[test]
+fn an_npc_ahead_covers_the_expected_pixels() {
+    // Camera at x = 11.6; an NPC ahead on the camera's axis, its rear face
+    // 7.6 m ahead (centre 10 m), 1.05 m either side, 1.5 m high (below the
+    // camera, so its top projects below the horizon).
+    let cam_x = OFF.0 + 1.6;
+    let w = World::new(two_way_road(300.0), vec![]).unwrap();
+    let img = render_agents(&w, &[npc(cam_x + 10.0, OFF.1, 0.0)], OFF.0, OFF.1, 0.0);
+    // Columns: u + 0.5 in [80 - 80 * 1.05 / 7.6, 80 + 80 * 1.05 / 7.6] =
+    // [68.9, 91.1]: 69..=90. Rows: top 40 + 80 * 0.2 / 7.6 = 42.1, foot
+    // 40 + 80 * 1.7 / 7.6 = 57.9, so centres 42.5..=57.5: rows 42..=57.
+    for v in 0..80 {
+        for u in 0..160 {
+            let inside = (69..=90).contains(&u) && (42..=57).contains(&v);
+            assert_eq!(img[v * 160 + u] == VEHICLE, inside, "row {v} col {u}: {}", img[v * 160 + u]);
+        }
+    }
+    // Crossing the road (heading +y), its side 10 - 1.05 = 8.95 m ahead and
+    // 2.4 m either side: columns u + 0.5 in 80 -+ 80 * 2.4 / 8.95 = [58.5,
+    // 101.5]: 59..=100; rows: top 40 + 16 / 8.95 = 41.8, foot 40 + 136 /
+    // 8.95 = 55.2: 42..=54.
+    let img = render_agents(&w, &[npc(cam_x + 10.0, OFF.1, std::f64::consts::FRAC_PI_2)], OFF.0, OFF.1, 0.0);
+    for v in 0..80 {
+        for u in 0..160 {
+            let inside = (59..=100).contains(&u) && (42..=54).contains(&v);
+            assert_eq!(img[v * 160 + u] == VEHICLE, inside, "crossing: row {v} col {u}: {}", img[v * 160 + u]);
+        }
+    }
+}
+
+#[test]
+fn npcs_and_buildings_hide_one_another() {
+    let cam_x = OFF.0 + 1.6;
+    // The building of `an_obstacle_ahead_covers_the_expected_pixels`: rows
+    // 31..=46, columns 72..=87, front face 20 m ahead.
+    let w = World::new(two_way_road(300.0), vec![building(cam_x + 21.0, OFF.1, 1.0, 2.0, 4.0)]).unwrap();
+    let static_img = render(&mut cam(), &w, OFF.0, OFF.1, 0.0);
+    // Behind the building: hidden, the frame is the static one.
+    let behind = npc(cam_x + 30.0, OFF.1, 0.0);
+    assert_eq!(render_agents(&w, &[behind], OFF.0, OFF.1, 0.0), static_img);
+    // The same NPC without the building is seen (so the check above can fail).
+    let open = World::new(two_way_road(300.0), vec![]).unwrap();
+    assert!(render_agents(&open, &[behind], OFF.0, OFF.1, 0.0).contains(&VEHICLE));
+    // In front of the building: the NPC's pixels (rows 42..=57, columns
+    // 69..=90) over the building's, the building's elsewhere.
+    let img = render_agents(&w, &[npc(cam_x + 10.0, OFF.1, 0.0)], OFF.0, OFF.1, 0.0);
+    for v in 0..80 {
+        for u in 0..160 {
+            let want = if (69..=90).contains(&u) && (42..=57).contains(&v) {
+                VEHICLE
+            } else if (72..=87).contains(&u) && (31..=46).contains(&v) {
+                BUILDING
+            } else {
+                static_img[v * 160 + u]
+            };
+            assert_eq!(img[v * 160 + u], want, "row {v} col {u}");
+        }
+    }
+    // Behind the camera and beyond the far plane: not drawn.
+    let hidden = [npc(cam_x - 2.5, OFF.1, 0.0), npc(cam_x + 102.5, OFF.1, 0.0)];
+    assert_eq!(render_agents(&open, &hidden, OFF.0, OFF.1, 0.0), render(&mut cam(), &open, OFF.0, OFF.1, 0.0));
 }
 
 #[test]
@@ -453,6 +544,41 @@ fn batch_frames_match_a_standalone_render() {
         let img = render(&mut c, &world, st.position.x, st.position.y, st.yaw_rad);
         assert_eq!(&b.camera().unwrap()[i * 12800..(i + 1) * 12800], &img[..]);
     }
+}
+
+fn traffic_trace(threads: usize) -> Vec<u8> {
+    let world = Arc::new(World::town("compact", 0).unwrap());
+    let mut cfg = EnvConfig::default();
+    cfg.traffic.vehicles_per_km = 30.0;
+    cfg.camera = CameraConfig { enabled: true, width_px: 64, height_px: 32, ..Default::default() };
+    let n = 4;
+    let mut b = BatchEnv::new(world.clone(), cfg.clone(), n, threads, EpisodeSource::Sampled { base_seed: 2 }).unwrap();
+    b.reset(None).unwrap();
+    let mut c = Camera::new(cfg.camera).unwrap();
+    let fl = cfg.camera.frame_len();
+    let (mut frames, mut with_npcs) = (Vec::new(), 0);
+    let mut acts = vec![0.0; 3 * n];
+    let mut mine = vec![0u8; fl];
+    for _ in 0..100 {
+        b.autopilot_actions(&Default::default(), &mut acts).unwrap();
+        b.step(&acts).unwrap();
+        for i in 0..n {
+            let st = b.env(i).vehicle().state();
+            c.render_with_agents(&world, b.env(i).traffic().bodies(), st.position, st.yaw_rad, &mut mine).unwrap();
+            let theirs = &b.camera().unwrap()[i * fl..(i + 1) * fl];
+            assert_eq!(theirs, &mine[..], "env {i}: the batch draws the env's traffic");
+            c.render(&world, st.position, st.yaw_rad, &mut mine).unwrap();
+            with_npcs += (theirs != &mine[..]) as usize;
+        }
+        frames.extend_from_slice(b.camera().unwrap());
+    }
+    assert!(with_npcs > 20, "NPCs were in view in only {with_npcs} of 400 frames");
+    frames
+}
+
+#[test]
+fn batch_frames_draw_the_traffic_for_any_thread_count() {
+    assert_eq!(traffic_trace(1), traffic_trace(2));
 }
 
 #[test]
