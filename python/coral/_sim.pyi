@@ -22,6 +22,7 @@ __all__ = [
     "camera_classes",
     "observation_layout",
     "default_config",
+    "check_config",
     "derive_seed",
     "collision_kinds",
     "_after_fork_in_child",
@@ -150,6 +151,9 @@ class BatchEnv:
     def agent_poses(self, i: int) -> npt.NDArray[np.float64]:
         """(n_agents, 7) other road users of env i: x, y (m), yaw (rad),
         length, width (m), speed (m/s), kind (1 = vehicle)."""
+    def terminal_agent_poses(self, i: int) -> npt.NDArray[np.float64]:
+        """`agent_poses` at the end of env i's last finished episode (valid
+        where `done()` is non-zero)."""
     def light_states(self, i: int) -> list[int]:
         """State of every light for env i: 1 green, 2 yellow, 3 red."""
     def set_stage(self, stage: str) -> None:
@@ -164,6 +168,10 @@ def collision_kinds() -> list[tuple[int, str]]: ...
 def camera_classes() -> list[str]: ...
 def observation_layout(n_lidar: int = 64) -> list[dict[str, Any]]: ...
 def default_config() -> str: ...
+def check_config(config: str) -> None:
+    """Parses and checks an environment config (JSON) as `BatchEnv` does;
+    raises ParseError (bad JSON, unknown key) or ConfigError (a value out
+    of range, naming the field)."""
 def _after_fork_in_child() -> None: ...
 def derive_seed(seed: int, domain: str, index: int) -> int:
     """The seed of stream `index` of `domain` (e.g. "train", "stage_eval")

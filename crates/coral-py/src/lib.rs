@@ -198,7 +198,39 @@ fn copy_into<T: numpy::Element + Copy, D: numpy::ndarray::Dimension>(
     Ok(())
 }
 
+/// Agent bodies as `agent_poses` rows: x, y, yaw, length, width, speed,
+/// kind code.
+fn agent_rows<'py>(py: Python<'py>, bodies: &[coral_sim::traffic::AgentBody]) -> Bound<'py, PyArray2<f64>> {
+    let a = PyArray2::zeros(py, [bodies.len(), 7], false);
+    {
+        let mut w = a.readwrite();
+        let s = w.as_slice_mut().expect("fresh array is contiguous");
+        for (k, b) in bodies.iter().enumerate() {
+            let kind = match b.kind {
+                coral_sim::traffic::AgentKind::Vehicle => 1.0,
+            };
+            s[7 * k..7 * k + 7].copy_from_slice(&[
+                b.center.x,
+                b.center.y,
+                b.yaw_rad,
+                2.0 * b.half_length_m,
+                2.0 * b.half_width_m,
+                b.speed_mps,
+                kind,
+            ]);
+        }
+    }
+    a
+}
+
 impl PyBatchEnv {
+    fn check_env(&self, i: usize) -> PyResult<()> {
+        if i >= self.inner.n_envs() {
+            return Err(errors::InputError::new_err(format!("env index {i} out of range ({} envs)", self.inner.n_envs())));
+        }
+        Ok(())
+    }
+
     /// The camera arrays, or the core's "camera is disabled" error.
     fn camera_arrays(&self) -> PyResult<&CameraArrays> {
         self.inner.camera().py_err()?;
@@ -493,30 +525,15 @@ impl PyBatchEnv {
     /// The other road users of env i now, (n_agents, 7): x, y (m), yaw
     /// (rad), length, width (m), speed (m/s) and kind (1 = vehicle).
     fn agent_poses<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        if i >= self.inner.n_envs() {
-            return Err(errors::InputError::new_err(format!("env index {i} out of range ({} envs)", self.inner.n_envs())));
-        }
-        let bodies = self.inner.env(i).traffic().bodies();
-        let a = PyArray2::zeros(py, [bodies.len(), 7], false);
-        {
-            let mut w = a.readwrite();
-            let s = w.as_slice_mut().expect("fresh array is contiguous");
-            for (k, b) in bodies.iter().enumerate() {
-                let kind = match b.kind {
-                    coral_sim::traffic::AgentKind::Vehicle => 1.0,
-                };
-                s[7 * k..7 * k + 7].copy_from_slice(&[
-                    b.center.x,
-                    b.center.y,
-                    b.yaw_rad,
-                    2.0 * b.half_length_m,
-                    2.0 * b.half_width_m,
-                    b.speed_mps,
-                    kind,
-                ]);
-            }
-        }
-        Ok(a)
+        self.check_env(i)?;
+        Ok(agent_rows(py, self.inner.env(i).traffic().bodies()))
+    }
+
+    /// `agent_poses` at the end of env i's last finished episode (valid
+    /// where `done()` is non-zero, as `terminal_poses`).
+    fn terminal_agent_poses<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        self.check_env(i)?;
+        Ok(agent_rows(py, self.inner.terminal_agents(i)))
     }
 
     /// State of every traffic light as seen by env i: 1 green, 2 yellow, 3 red.
@@ -635,6 +652,14 @@ fn default_config() -> String {
     serde_json::to_string_pretty(&EnvConfig::default()).expect("config serializes")
 }
 
+/// Parses and checks an environment config (JSON) as `BatchEnv` would, so
+/// that a tool can refuse a bad one before it writes anything.
+#[pyfunction]
+fn check_config(config: &str) -> PyResult<()> {
+    EnvConfig::from_json(config).py_err()?;
+    Ok(())
+}
+
 #[pymodule]
 fn _sim(m: &Bound<'_, PyModule>) -> PyResult<()> {
     errors::register(m)?;
@@ -646,6 +671,7 @@ fn _sim(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(camera_classes, m)?)?;
     m.add_function(wrap_pyfunction!(observation_layout, m)?)?;
     m.add_function(wrap_pyfunction!(default_config, m)?)?;
+    m.add_function(wrap_pyfunction!(check_config, m)?)?;
     m.add_function(wrap_pyfunction!(_after_fork_in_child, m)?)?;
     m.add_function(wrap_pyfunction!(derive_seed, m)?)?;
     m.add_function(wrap_pyfunction!(collision_kinds, m)?)?;

@@ -18,6 +18,7 @@ use rayon::iter::Either;
 use rayon::prelude::*;
 
 use crate::camera::Camera;
+use crate::traffic::AgentBody;
 use crate::config::{EnvConfig, StageParams, TerminationReason};
 use crate::env::{Env, EpisodeSummary};
 use crate::episode::EpisodeSpec;
@@ -135,6 +136,9 @@ struct Slot {
     list_index: Option<usize>,
     /// Vehicle pose (x, y, yaw) at the end of the last finished episode.
     terminal_pose: [f64; 3],
+    /// The traffic's bodies at the end of the last finished episode (its
+    /// capacity kept, so that episode ends do not allocate).
+    terminal_agents: Vec<AgentBody>,
     summary: Option<EpisodeSummary>,
     /// The env's camera (its scratch space), when enabled.
     camera: Option<Camera>,
@@ -237,6 +241,7 @@ impl BatchEnv {
                 fresh: false,
                 list_index: None,
                 terminal_pose: [0.0; 3],
+                terminal_agents: Vec::new(),
                 summary: None,
                 camera,
             });
@@ -408,6 +413,13 @@ impl BatchEnv {
         self.slots[i].terminal_pose
     }
 
+    /// Env i's other road users at the end of its last finished episode
+    /// (what [`BatchEnv::terminal_camera`] drew), as
+    /// [`crate::traffic::Traffic::bodies`] gives them while it runs.
+    pub fn terminal_agents(&self, i: usize) -> &[AgentBody] {
+        &self.slots[i].terminal_agents
+    }
+
     /// List position of the episode env i is playing (list sources, while
     /// active).
     pub fn list_index(&self, i: usize) -> Option<usize> {
@@ -539,6 +551,8 @@ impl BatchEnv {
                 slot.summary = slot.env.summary();
                 let st = slot.env.vehicle().state();
                 slot.terminal_pose = [st.position.x, st.position.y, st.yaw_rad];
+                slot.terminal_agents.clear();
+                slot.terminal_agents.extend_from_slice(slot.env.traffic().bodies());
                 t.copy_from_slice(o);
                 slot.render(tcam)?;
                 start_next(slot, i, n, source, o)?;

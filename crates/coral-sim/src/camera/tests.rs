@@ -556,10 +556,10 @@ fn traffic_trace(threads: usize) -> Vec<u8> {
     b.reset(None).unwrap();
     let mut c = Camera::new(cfg.camera).unwrap();
     let fl = cfg.camera.frame_len();
-    let (mut frames, mut with_npcs) = (Vec::new(), 0);
+    let (mut frames, mut with_npcs, mut ended) = (Vec::new(), 0, 0);
     let mut acts = vec![0.0; 3 * n];
     let mut mine = vec![0u8; fl];
-    for _ in 0..100 {
+    for _ in 0..300 {
         b.autopilot_actions(&Default::default(), &mut acts).unwrap();
         b.step(&acts).unwrap();
         for i in 0..n {
@@ -569,10 +569,19 @@ fn traffic_trace(threads: usize) -> Vec<u8> {
             assert_eq!(theirs, &mine[..], "env {i}: the batch draws the env's traffic");
             c.render(&world, st.position, st.yaw_rad, &mut mine).unwrap();
             with_npcs += (theirs != &mine[..]) as usize;
+            if b.done()[i] != RUNNING {
+                // The last frame drew the traffic as the episode left it.
+                ended += 1;
+                let [x, y, yaw] = b.terminal_pose(i);
+                c.render_with_agents(&world, b.terminal_agents(i), Vec2::new(x, y), yaw, &mut mine).unwrap();
+                assert_eq!(&b.terminal_camera().unwrap()[i * fl..(i + 1) * fl], &mine[..], "env {i}: terminal frame");
+                assert!(!b.terminal_agents(i).is_empty());
+            }
         }
         frames.extend_from_slice(b.camera().unwrap());
     }
-    assert!(with_npcs > 20, "NPCs were in view in only {with_npcs} of 400 frames");
+    assert!(with_npcs > 50, "NPCs were in view in only {with_npcs} of 1200 frames");
+    assert!(ended > 0, "some episodes ended");
     frames
 }
 
