@@ -5,6 +5,7 @@ metrics."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -89,3 +90,101 @@ def test_metrics_split_collisions_by_kind() -> None:
     assert summarize([])["collisions_by_kind"] == {"static": 0, "vehicle": 0}
     with pytest.raises(ResultError, match="collision_kind"):
         summarize([result(**crash, collision_kind="pedestrian")])
+
+
+# -- evaluation, rendering and the env classes with traffic ---------------------------
+
+
+def test_episode_lists_replay_their_traffic(world: World) -> None:
+    from coral.evaluation.protocol import sample_episode_list
+
+    eps = sample_episode_list(world, 3, 30.0, 60.0, seed=4)
+    cfg = traffic_config(10.0)
+
+    def first_poses(specs: list[str]) -> list[np.ndarray]:
+        b = BatchEnv(world, 3, config=cfg, threads=1, episodes=specs)
+        return [b.agent_poses(i) for i in range(3)]
+
+    a, b = first_poses(eps), first_poses(eps)
+    assert all(np.array_equal(x, y) and len(x) > 0 for x, y in zip(a, b))
+    # Another traffic seed on the same route: other traffic.
+    doc = json.loads(eps[0])
+    assert isinstance(doc["traffic_seed"], int)
+    doc["traffic_seed"] += 1
+    c = first_poses([json.dumps(doc), *eps[1:]])
+    assert not np.array_equal(a[0], c[0]) and np.array_equal(a[1], c[1])
+
+
+def test_cli_eval_with_traffic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from coral.cli import main
+
+    out = tmp_path / "ev"
+    args = ["eval", "--autopilot", "--maps", "grid", "--n", "6", "--d-min", "60", "--d-max", "120", "--envs", "3"]
+    assert main([*args, "--traffic", "vehicles_per_km=25", "--traffic", "idm.time_headway_s=1.2",
+                 "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Coll (static/vehicle)" in printed and '"vehicles_per_km": 25' in printed
+    settings = json.loads((out / "eval.json").read_text())
+    assert settings["config"]["traffic"] == {"vehicles_per_km": 25, "idm": {"time_headway_s": 1.2}}
+    metrics = json.loads((out / "summary.json").read_text())["maps"][0]["metrics"]
+    assert set(metrics["collisions_by_kind"]) == {"static", "vehicle"}
+    row = next(r for r in (out / "summary.csv").read_text().splitlines()[1:])
+    header = (out / "summary.csv").read_text().splitlines()[0].split(",")
+    assert "collisions_vehicle" in header and "collisions_static" in header
+    assert int(row.split(",")[header.index("collisions_vehicle")]) == metrics["collisions_by_kind"]["vehicle"]
+    # The list replays with its traffic: the same results in another directory.
+    again = tmp_path / "again"
+    assert main(["eval", "--autopilot", "--episodes", str(out / "grid" / "episodes.jsonl"), "--envs", "2",
+                 "--traffic", "vehicles_per_km=25", "--traffic", "idm.time_headway_s=1.2", "--out", str(again),
+                 "--quiet"]) == 0
+    assert (again / "grid" / "results.jsonl").read_text() == (out / "grid" / "results.jsonl").read_text()
+    # Results with traffic are not mixed with results without.
+    assert main([*args, "--out", str(out), "--quiet"]) == 2
+    assert "config" in capsys.readouterr().err
+    # A bad value is refused before anything is written, naming the field.
+    bad = tmp_path / "bad"
+    assert main([*args, "--traffic", "vehicles_per_km=-3", "--out", str(bad), "--quiet"]) == 2
+    assert "traffic.vehicles_per_km" in capsys.readouterr().err and not (bad / "eval.json").exists()
+    assert main([*args, "--traffic", "idm.headway=1", "--out", str(bad), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "traffic.idm has no key 'headway'" in err and "time_headway_s" in err
+    assert main([*args, "--traffic", "idm=1", "--out", str(bad), "--quiet"]) == 2
+    assert "traffic.idm is a table" in capsys.readouterr().err
+
+
+def test_eval_config_refuses_two_densities() -> None:
+    from coral.evaluation.protocol import eval_config, stage_params
+
+    stage = {**stage_params(4), "vehicles_per_km": 5.0}
+    assert eval_config(stage, {"traffic": {"idm": {"time_headway_s": 1.2}}})["stage"]["vehicles_per_km"] == 5.0
+    with pytest.raises(ConfigError, match=r"traffic\.vehicles_per_km = 20.*stage sets its own vehicles_per_km = 5"):
+        eval_config(stage, {"traffic": {"vehicles_per_km": 20}})
+
+
+def test_env_classes_take_the_traffic_config() -> None:
+    import gymnasium as gym
+
+    from coral.envs.topdown import AGENT
+
+    cfg = {"traffic": {"vehicles_per_km": 30.0}}
+    env = gym.make("coral/Grid-v1", config=cfg, render_mode="rgb_array")
+    env.reset(seed=3)
+    sim = env.unwrapped.sim  # type: ignore[attr-defined]
+    assert len(sim.agent_poses(0)) > 0
+    fill = np.array(AGENT[1][1])
+    magenta = 0
+    for _ in range(30):
+        env.step(np.array([0.0, 0.4, 0.0], dtype=np.float32))
+        frame = env.render()
+        assert frame is not None
+        magenta += int((np.abs(frame.reshape(-1, 3).astype(int) - fill).sum(axis=1) <= 6).sum())
+    assert magenta > 0, "the live view draws the NPCs"
+    env.close()
+    with pytest.raises(coral.ParseError, match="vehicles_per_kilometre"):
+        gym.make("coral/Grid-v1", config={"traffic": {"vehicles_per_kilometre": 3}})
+    from coral.envs import CoralVecEnv
+
+    venv = CoralVecEnv(2, town="grid", config=cfg, seed=1, threads=1)
+    venv.reset()
+    assert all(len(venv.sim.agent_poses(i)) > 0 for i in range(2))
+    venv.close()

@@ -42,6 +42,32 @@ def _parse_override(text: str) -> tuple[str, object]:
     return key.strip(), parsed
 
 
+def traffic_table(pairs: list[tuple[str, object]] | None) -> dict[str, Any]:
+    """The env config's ``traffic`` table from ``--traffic KEY=VALUE`` pairs
+    (dotted keys reach nested tables: ``idm.time_headway_s=1.2``). Keys are
+    checked against the simulator's traffic table, so a typo names itself
+    here; values are checked by the simulator (``check_config``)."""
+    from coral._sim import default_config
+
+    known = json.loads(default_config())["traffic"]
+    out: dict[str, Any] = {}
+    for key, value in pairs or []:
+        node, ref = out, known
+        *parents, last = key.split(".")
+        for depth, part in enumerate([*parents, last]):
+            if not isinstance(ref, dict) or part not in ref:
+                where = ".".join(["traffic", *key.split(".")[:depth]])
+                keys = ", ".join(sorted(ref)) if isinstance(ref, dict) else "none (not a table)"
+                raise ConfigError(f"--traffic {key}: {where} has no key {part!r} (keys: {keys})")
+            ref = ref[part]
+        for part in parents:
+            node = node.setdefault(part, {})
+        if isinstance(ref, dict):
+            raise ConfigError(f"--traffic {key}: traffic.{key} is a table; set its keys ({', '.join(sorted(ref))})")
+        node[last] = value
+    return out
+
+
 def default_run_dir(system: str, config: str | None, map_spec: str, seed: int) -> Path:
     """``runs/<system>-<map>-seed<seed>`` for the paper's config; another
     config's name joins the system's (``runs/coral-governor-Town05-seed0``
@@ -166,6 +192,13 @@ def _add_policy_flags(p: argparse.ArgumentParser, onnx: bool = False) -> None:
                    help="LiDAR bins of the environment (default: the model's run.json or observation size; 64)")
 
 
+def _add_traffic_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--traffic", action="append", type=_parse_override, metavar="KEY=VALUE",
+                   help="a key of the env config's traffic table, e.g. --traffic vehicles_per_km=20 (repeatable; "
+                        "dotted keys for nested ones: --traffic idm.time_headway_s=1.2; default: no traffic, "
+                        "the paper's static world); each episode's traffic replays from its spec's traffic_seed")
+
+
 def _stage(args: argparse.Namespace) -> dict[str, Any]:
     from coral.evaluation.protocol import stage_params
 
@@ -194,6 +227,8 @@ def _eval(args: argparse.Namespace) -> int:
     config: dict[str, Any] = {}
     if bins is not None:
         config["lidar"] = {"n_bins": bins}
+    if args.traffic:
+        config["traffic"] = traffic_table(args.traffic)
     req = EvalRequest(
         policy=policy, policy_label=label, maps=maps, out=Path(args.out), stage=args.stage, stage_params=stage,
         config=config, episodes_file=Path(args.episodes) if args.episodes else None, n=args.n,
@@ -256,6 +291,8 @@ def _render(args: argparse.Namespace) -> int:
     world = load_world(map_arg)
     policy, label, _, _, bins = _policy(args)
     config: dict[str, Any] = {"lidar": {"n_bins": bins}} if bins is not None else {}
+    if args.traffic:
+        config["traffic"] = traffic_table(args.traffic)
     out = render_episode(world, spec, policy, Path(args.out), stage=_stage(args), config=config, every=args.every,
                          size_px=args.size, view_m=args.view_m, overview=args.overview, gif=args.gif, mp4=args.mp4,
                          title=f"{label} | {what}", seed=args.seed, quiet=args.quiet)
@@ -577,6 +614,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--stage", type=int, default=4, help="curriculum stage whose off-route criterion and route "
                                                          "lengths apply (default 4)")
     e.add_argument("--config", default=None, help="CORAL config with the [[stage]] tables (default configs/coral.toml)")
+    _add_traffic_flag(e)
     e.add_argument("--seed", type=int, default=0, help="episode sampling seed (and random-policy seed)")
     e.add_argument("--envs", type=int, default=16, help="parallel environments")
     e.add_argument("--threads", type=int, default=0, help="stepping threads (0 = all cores)")
@@ -612,6 +650,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_policy_flags(v)
     v.add_argument("--stage", type=int, default=4, help="stage whose off-route criterion applies (default 4)")
     v.add_argument("--config", default=None, help="CORAL config with the [[stage]] tables")
+    _add_traffic_flag(v)
     v.add_argument("--seed", type=int, default=0, help="random-policy seed")
     v.add_argument("--out", required=True, help="output directory (frames/, overview.png, replay.gif, replay.mp4)")
     v.add_argument("--every", type=int, default=4, help="draw every N-th step (default 4: 5 frames per second "

@@ -50,8 +50,8 @@ ProgressFn = Callable[[int, int], None]
 def load_stages(path: str | Path | None = None) -> list[dict[str, Any]]:
     """The ``[[stage]]`` tables of a CORAL config (default
     :data:`PAPER_CONFIG`) as StageParams dicts (d_min_m, d_max_m, tolerances,
-    off_route), stage 0 first; a missing tolerance key becomes None
-    (criterion inactive)."""
+    off_route, and a stage's ``vehicles_per_km`` where it sets one), stage 0
+    first; a missing tolerance key becomes None (criterion inactive)."""
     p = Path(path) if path is not None else PAPER_CONFIG
     try:
         doc = read_tables(p)
@@ -68,8 +68,13 @@ def load_stages(path: str | Path | None = None) -> list[dict[str, Any]]:
         tol = dict(st.get("tolerances", {}))
         for key in ("sidewalk_steps", "off_road_steps", "off_route_steps", "opposite_lane_steps", "stuck_steps"):
             tol.setdefault(key, None)
-        out.append({"d_min_m": float(st["d_min_m"]), "d_max_m": float(st["d_max_m"]),
-                    "tolerances": tol, "off_route": dict(st["off_route"])})
+        params = {"d_min_m": float(st["d_min_m"]), "d_max_m": float(st["d_max_m"]),
+                  "tolerances": tol, "off_route": dict(st["off_route"])}
+        # Only where set, so that evaluations of the static configs keep
+        # their recorded stage parameters.
+        if st.get("vehicles_per_km") is not None:
+            params["vehicles_per_km"] = st["vehicles_per_km"]
+        out.append(params)
     return out
 
 
@@ -86,13 +91,18 @@ def eval_config(stage: Mapping[str, Any] | None = None, extra: Mapping[str, Any]
     """Environment config for evaluation: ``{"mode": "eval"}`` with the
     stage's parameters (default Stage 4) and ``extra`` keys (e.g.
     ``{"lidar": {"n_bins": 32}}``) merged in; ``extra`` may not set mode or
-    stage."""
+    stage, nor a traffic density where the stage sets its own (the stage's
+    would silently win)."""
     cfg: dict[str, Any] = dict(extra or {})
     for key in ("mode", "stage"):
         if key in cfg:
             raise ConfigError(f"eval config: {key!r} is set by the evaluation protocol, not by extra config")
     cfg["mode"] = "eval"
     cfg["stage"] = dict(stage) if stage is not None else stage_params(4)
+    per_km = cfg["stage"].get("vehicles_per_km")
+    if per_km is not None and "vehicles_per_km" in (cfg.get("traffic") or {}):
+        raise ConfigError(f"traffic.vehicles_per_km = {cfg['traffic']['vehicles_per_km']!r}: the stage sets its own "
+                          f"vehicles_per_km = {per_km!r}, which overrides it; drop one of the two")
     return cfg
 
 

@@ -31,11 +31,12 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from coral import __version__
-from coral._sim import ConfigError, EpisodeError, World, town_presets
+from coral._sim import ConfigError, EpisodeError, World, check_config, town_presets
 from coral.common.provenance import provenance, world_hash
 from coral.common.atomic import file_sha256, write_bytes, write_json, write_jsonl, write_text
-from coral.sim.quantities import REASONS
-from coral.evaluation.protocol import ConstantPolicy, Policy, episode_info, evaluate, load_episode_list, save_episode_list, sample_episode_list
+from coral.sim.quantities import COLLISION_KINDS, REASONS
+from coral.evaluation.protocol import (ConstantPolicy, Policy, episode_info, eval_config, evaluate, load_episode_list,
+                                       save_episode_list, sample_episode_list)
 from coral.sim.maps import load_world
 from coral.evaluation.metrics import COLUMNS, summarize
 from coral.evaluation.route_kinds import summarize_by_route_kind
@@ -260,6 +261,9 @@ def run_eval(req: EvalRequest) -> dict[str, Any]:
         raise ConfigError(f"--maps: several maps would share the directory {', '.join(dup)}")
     if req.episodes_file is not None and len(req.maps) != 1:
         raise ConfigError(f"--episodes replays one list on one map; --maps gives {len(req.maps)} maps")
+    # A bad config (a traffic value out of range, say) fails before eval.json
+    # records it, so that the corrected rerun is not refused as different.
+    check_config(json.dumps(eval_config(req.stage_params, {**getattr(req.policy, "env_config", {}), **req.config})))
     req.out.mkdir(parents=True, exist_ok=True)
     settings = _settings(req)
     if not req.redo:
@@ -292,6 +296,9 @@ def metric_columns(with_comp: bool = True, with_counts: bool = True) -> list[Col
         cols += [Column("stuck", "Stuck"), Column("timeout", "Timeout"), Column("episodes", "Episodes"),
                  Column("steps", "Steps", markdown=False), Column("successes", "successes", markdown=False),
                  Column("collisions", "collisions", markdown=False)]
+        kinds = list(COLLISION_KINDS.values())
+        cols += [Column("collisions_by_kind", f"Coll ({'/'.join(kinds)})", data=False)]
+        cols += [Column(f"collisions_{k}", f"collisions {k}", markdown=False) for k in kinds]
         cols += [Column(f"ended_{r}", f"ended {r}", markdown=False) for r in REASONS.values()]
     return cols
 
@@ -301,6 +308,12 @@ def metric_row(m: dict[str, Any]) -> dict[str, Any]:
     row = {k: m.get(k) for k in (*COLUMNS, "red_encounters", "red_violations", "stuck", "timeout", "episodes",
                                   "steps", "successes", "collisions")}
     row["red_ev"] = f"{m['red_encounters']}/{m['red_violations']}"
+    # Results summarized before traffic have no split: every collision was static.
+    by_kind = m.get("collisions_by_kind") or {"static": m.get("collisions", 0)}
+    counts = [int(by_kind.get(k, 0)) for k in COLLISION_KINDS.values()]
+    row["collisions_by_kind"] = "/".join(str(c) for c in counts)
+    for k, c in zip(COLLISION_KINDS.values(), counts):
+        row[f"collisions_{k}"] = c
     for r, count in (m.get("ended") or {}).items():
         row[f"ended_{r}"] = count
     return row
@@ -319,7 +332,10 @@ def cross_town_table(summary: dict[str, Any]) -> Table:
     notes = [f"Policy: {summary['policy']}; {what}; off-route criterion of stage {stage} "
              f"(margin {sp.get('off_route', {}).get('margin_m', '?')} m); evaluation-mode termination "
              "(goal, collision, 600-step stuck, 5000-step timeout). Rates in %, e_lat in m, red lights as "
-             "encounters/violations."]
+             "encounters/violations, collisions by what was hit."]
+    traffic = (summary.get("config") or {}).get("traffic")
+    notes.append(f"Traffic: {json.dumps(traffic, sort_keys=True)} (each episode's from its spec's traffic_seed)."
+                 if traffic else "Traffic: none (the paper's static world).")
     return Table("summary", f"Evaluation of {summary['policy']}",
                  [Column("map", "Town", align="left"), Column("world", "World", markdown=False)] + metric_columns(),
                  rows, notes)
