@@ -118,3 +118,55 @@ def test_map_layer_draws_every_shape() -> None:
     assert px(-8, 7) == OBSTACLE["building"][0] and px(8, -6) == OBSTACLE["tree"][0]
     assert px(-8, -6) == OBSTACLE["parked_vehicle"][0] and px(-15, 0) == ROAD
     assert px(0, 0.9) == (240, 40, 40), "the stop line takes its light's state (red)"
+
+
+def test_frames_draw_the_traffic(world: World, episode: str) -> None:
+    from coral.envs.topdown import AGENT, View
+
+    rp = record_episode(world, episode, "autopilot", every=5, config={"traffic": {"vehicles_per_km": 30.0}})
+    assert all(f.agents.shape[1] == 7 for f in rp.frames) and all(len(f.agents) > 0 for f in rp.frames)
+    # The frames follow the traffic: NPCs move between frames.
+    assert not np.array_equal(rp.frames[0].agents[:, :2], rp.frames[-1].agents[:, :2])
+    painter, size, view_m = Painter(world), 320, 60.0
+    fill = np.array(AGENT[1][1])
+    seen = 0
+    for k, f in enumerate(rp.frames):
+        view = View(f.x, f.y, size / view_m, size, size)
+        # NPC centres well inside the picture, clear of the ego and the HUD.
+        inside = [(a, view.px(a[None, :2])[0]) for a in f.agents
+                  if np.hypot(a[0] - f.x, a[1] - f.y) > 6.0]
+        inside = [(a, (int(u), int(v))) for a, (u, v) in inside if 20 <= u < size - 20 and 90 <= v < size - 20]
+        if not inside:
+            continue
+        img = np.asarray(painter.frame(rp, k, size_px=size, view_m=view_m)).astype(int)
+        bare = rp.frames[k].agents
+        rp.frames[k].agents = bare[:0]
+        without = np.asarray(painter.frame(rp, k, size_px=size, view_m=view_m)).astype(int)
+        rp.frames[k].agents = bare
+        for a, (u, v) in inside:
+            assert np.abs(img[v, u] - fill).sum() <= 6, f"frame {k}: NPC at {a[:2]} drawn at pixel {(u, v)}"
+            assert np.abs(without[v, u] - fill).sum() > 60, "the colour is the NPC's, not the map's"
+            seen += 1
+    assert seen >= 3, f"only {seen} NPCs in view"
+
+
+def test_cli_render_with_traffic(tmp_path: Path, episode: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from coral.envs.topdown import AGENT
+
+    lst = tmp_path / "l.jsonl"
+    save_episode_list(lst, [episode])
+    out = tmp_path / "r"
+    assert main(["render", "--episodes", str(lst), "--autopilot", "--traffic", "vehicles_per_km=40", "--out",
+                 str(out), "--every", "20", "--size", "240", "--view-m", "80", "--quiet"]) == 0
+    fill = np.array(AGENT[1][1])
+    hits = 0
+    for f in sorted((out / "frames").glob("frame_*.png")):
+        with Image.open(f) as im:
+            px = np.asarray(im.convert("RGB")).reshape(-1, 3).astype(int)
+        hits += int((np.abs(px - fill).sum(axis=1) <= 6).sum())
+    assert hits > 50
+    capsys.readouterr()
+    assert main(["render", "--episodes", str(lst), "--autopilot", "--traffic", "vehicles_per_kilometre=4",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--traffic vehicles_per_kilometre" in err and "vehicles_per_km" in err

@@ -16,6 +16,10 @@ vehicle, ``view_m`` metres wide):
 * the route polyline (blue) and the goal (3 m circle), the vehicle's trail
   (orange), its footprint (4.8 m x 2.1 m box at the pose, red, with a white
   windscreen bar at the front);
+* the other road users (``BatchEnv.agent_poses``, recorded per frame):
+  boxes of their size coloured by kind (:data:`AGENT`: NPC vehicles
+  magenta), with the ego's white windscreen bar at their front for the
+  heading;
 * LiDAR sectors: the 180 degree forward field of view split into the
   histogram's bins (bin 0 rightmost), each drawn out to its measured
   distance (range 30 m; faint where nothing is in range);
@@ -71,6 +75,13 @@ OBSTACLE: dict[str, tuple[RGB, RGB]] = {
     "parked_vehicle": ((70, 110, 170), (30, 50, 90)),
 }
 OTHER_OBSTACLE: tuple[RGB, RGB] = ((130, 90, 180), (80, 50, 120))
+#: Agent kind code (``agent_poses`` column 6) -> (name, fill, outline).
+#: Magenta: nothing on the map or the HUD uses it, and it is far from the
+#: ego's red and the parked vehicles' blue.
+AGENT: dict[int, tuple[str, RGB, RGB]] = {1: ("vehicle", (215, 60, 190), (90, 20, 80))}
+OTHER_AGENT: tuple[str, RGB, RGB] = ("other", (130, 90, 180), (80, 50, 120))
+#: Columns of an ``agent_poses`` row.
+AGENT_COLUMNS = ("x", "y", "yaw", "length", "width", "speed", "kind")
 
 #: Supersampling factor (frames drawn this many times larger, then reduced).
 SS = 2
@@ -330,6 +341,8 @@ class Frame:
     light_ahead: int
     light_distance_m: float
     reason: str | None = None
+    #: The other road users, ``(n, 7)`` rows of :data:`AGENT_COLUMNS`.
+    agents: Array = field(default_factory=lambda: np.zeros((0, len(AGENT_COLUMNS))))
 
 
 @dataclass
@@ -399,12 +412,27 @@ def _draw_dynamic(img: Image.Image, view: View, rp: Replay, upto: int, f: Frame,
     tr = rp.trail[: upto + 1, :2]
     if len(tr) >= 2:
         d.line(view.px(tr), fill=TRAIL, width=view.w(0.3, 2 * SS), joint="curve")
-    body = _box(f.x, f.y, rp.vehicle_length_m / 2, rp.vehicle_width_m / 2, f.yaw)
-    d.polygon(view.px(body), fill=VEHICLE, outline=(20, 20, 20), width=max(1, view.w(0.08)))
-    c, s = math.cos(f.yaw), math.sin(f.yaw)
-    ws = np.array([[f.x + 1.1 * c - 0.8 * s, f.y + 1.1 * s + 0.8 * c], [f.x + 1.1 * c + 0.8 * s, f.y + 1.1 * s - 0.8 * c]])
-    d.line(view.px(ws), fill=WHITE, width=view.w(0.35, 2))
+    x0, y0, x1, y1 = view.bounds
+    for x, y, yaw, length, width, _, kind in f.agents:
+        r = 0.5 * math.hypot(length, width)
+        if x + r < x0 or x - r > x1 or y + r < y0 or y - r > y1:
+            continue
+        _, fill, outline = AGENT.get(int(kind), OTHER_AGENT)
+        _draw_car(d, view, float(x), float(y), float(yaw), float(length), float(width), fill, outline)
+    _draw_car(d, view, f.x, f.y, f.yaw, rp.vehicle_length_m, rp.vehicle_width_m, VEHICLE, (20, 20, 20))
     return img
+
+
+def _draw_car(d: ImageDraw.ImageDraw, view: View, x: float, y: float, yaw: float, length_m: float, width_m: float,
+              fill: RGB, outline: RGB) -> None:
+    """A box with a white windscreen bar across its front half (the heading)."""
+    body = _box(x, y, length_m / 2, width_m / 2, yaw)
+    d.polygon(view.px(body), fill=fill, outline=outline, width=max(1, view.w(0.08)))
+    c, s = math.cos(yaw), math.sin(yaw)
+    # The ego's bar (1.1 m ahead, 1.6 m wide on its 4.8 x 2.1 m body), scaled.
+    ahead, half = 1.1 * length_m / 4.8, 0.8 * width_m / 2.1
+    ws = np.array([[x + ahead * c - half * s, y + ahead * s + half * c], [x + ahead * c + half * s, y + ahead * s - half * c]])
+    d.line(view.px(ws), fill=WHITE, width=view.w(0.35, 2))
 
 
 def _hud(img: Image.Image, lines: list[str], scale: float) -> None:
@@ -513,12 +541,12 @@ class LiveView:
         self._figure: Any = None
 
     def _frame(self, sim: BatchEnv, i: int, pose: Array, obs: npt.NDArray[np.float32], step: int,
-               reason: str | None) -> Frame:
+               reason: str | None, agents: Array) -> Frame:
         q = sim.quantities()[i]
         return Frame(step, float(pose[0]), float(pose[1]), float(pose[2]), float(q[QUANTITY["speed"]]) if step else 0.0,
                      np.asarray(obs[self.lidar_slice], dtype=np.float64) * float(self.lidar["range_m"]),
                      list(sim.light_states(i)), int(q[QUANTITY["light_state"]]) if step else 0,
-                     float(q[QUANTITY["light_distance"]]) if step else -1.0, reason)
+                     float(q[QUANTITY["light_distance"]]) if step else -1.0, reason, agents)
 
     def start(self, sim: BatchEnv, i: int) -> None:
         """Env ``i`` is at the start of its current episode."""
@@ -528,7 +556,7 @@ class LiveView:
             self.routes[i] = _arr([(w["x"], w["y"]) for w in wps])
         pose = sim.poses()[i].copy()
         self.trails[i] = [pose]
-        self.frames[i] = self._frame(sim, i, pose, sim.obs()[i], 0, None)
+        self.frames[i] = self._frame(sim, i, pose, sim.obs()[i], 0, None, sim.agent_poses(i))
         self.ended[i] = False
 
     def record(self, sim: BatchEnv, i: int, *, ended: bool) -> None:
@@ -541,10 +569,11 @@ class LiveView:
             s = sim.summaries()[i]
             reason = str(s["reason"]) if s is not None else REASONS.get(int(sim.reasons()[i]), "?")
             obs = sim.terminal_obs()[i]
+            agents = sim.terminal_agent_poses(i)
         else:
-            pose, reason, obs = sim.poses()[i].copy(), None, sim.obs()[i]
+            pose, reason, obs, agents = sim.poses()[i].copy(), None, sim.obs()[i], sim.agent_poses(i)
         self.trails[i].append(pose)
-        self.frames[i] = self._frame(sim, i, pose, obs, len(self.trails[i]) - 1, reason)
+        self.frames[i] = self._frame(sim, i, pose, obs, len(self.trails[i]) - 1, reason, agents)
         self.ended[i] = bool(ended and sim.done()[i])
 
     def image(self, i: int) -> npt.NDArray[np.uint8]:

@@ -16,7 +16,7 @@ from PIL import Image, ImageDraw
 
 from coral._sim import BatchEnv, World, default_config
 from coral.common.atomic import atomic_path
-from coral.envs.topdown import (_arr, _font, Frame, GRASS, LIGHT, LIGHT_UNKNOWN, MapLayer, OBSTACLE,
+from coral.envs.topdown import (_arr, _font, AGENT, Frame, GRASS, LIGHT, LIGHT_UNKNOWN, MapLayer, OBSTACLE,
                                 OTHER_OBSTACLE, Painter, Replay, RGB, ROAD, ROUTE, _scale_bar, SIDEWALK, SS, TRAIL,
                                 VEHICLE, View, WHITE, YELLOW)
 from coral.evaluation.protocol import Policy, RandomPolicy, eval_config
@@ -27,7 +27,7 @@ def record_episode(world: World, spec: str, policy: Policy, *, stage: Mapping[st
                    config: Mapping[str, Any] | None = None, every: int = 1, seed: int = 0) -> Replay:
     """Replays ``spec`` with ``policy`` on a 1-env ``BatchEnv`` in evaluation
     mode; records a :class:`Frame` every ``every`` steps (and the first and
-    last step)."""
+    last step), each with the other road users as they were then."""
     if every < 1:
         raise ValueError(f"every: {every} must be >= 1")
     observer = getattr(policy, "observer", None)
@@ -42,12 +42,16 @@ def record_episode(world: World, spec: str, policy: Policy, *, stage: Mapping[st
     route = _arr([(w["x"], w["y"]) for w in doc["route"]["waypoints"]])
 
     def frame(step: int, obs: npt.NDArray[np.float32], reason: str | None) -> Frame:
-        x, y, yaw = (float(v) for v in env.poses()[0])
+        # At the end, the pose and traffic the episode ended with (the
+        # env has gone idle or on to another episode).
+        pose = env.terminal_poses()[0] if reason is not None else env.poses()[0]
+        x, y, yaw = (float(v) for v in pose)
         q = env.quantities()[0]
         return Frame(step, x, y, yaw, float(q[QUANTITY["speed"]]) if step else 0.0,
                      np.asarray(obs[lidar], dtype=np.float64) * float(lidar_cfg["range_m"]),
                      list(env.light_states(0)), int(q[QUANTITY["light_state"]]) if step else 0,
-                     float(q[QUANTITY["light_distance"]]) if step else -1.0, reason)
+                     float(q[QUANTITY["light_distance"]]) if step else -1.0, reason,
+                     env.terminal_agent_poses(0) if reason is not None else env.agent_poses(0))
 
     frames = [frame(0, env.obs()[0], None)]
     trail = [env.poses()[0].copy()]
@@ -135,7 +139,8 @@ def _gif_palette(images: Sequence[Image.Image]) -> Image.Image:
     keep their colour)."""
     sample = [images[0], images[len(images) // 2], images[-1]]
     w, h = sum(im.width for im in sample), max(im.height for im in sample)
-    keys: list[RGB] = [*LIGHT.values(), VEHICLE, ROUTE[:3], TRAIL, YELLOW, WHITE, ROAD, SIDEWALK, GRASS]
+    keys: list[RGB] = [*LIGHT.values(), VEHICLE, *(fill for _, fill, _ in AGENT.values()), ROUTE[:3], TRAIL, YELLOW,
+                       WHITE, ROAD, SIDEWALK, GRASS]
     sw = max(8, w // len(keys))
     strip = Image.new("RGB", (max(w, sw * len(keys)), h + sw), (0, 0, 0))
     x = 0
