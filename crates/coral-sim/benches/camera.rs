@@ -1,6 +1,9 @@
 //! Semantic camera throughput at the default 160 x 80: batch steps of
 //! N = 64 envs with the camera off and on (the difference is the camera's
-//! cost; throughput is env-steps/s, i.e. frames/s when on), and one camera
+//! cost; throughput is env-steps/s, i.e. frames/s when on), the same with
+//! 30 NPC vehicles per env (`benches/traffic.rs`' density; the difference
+//! then includes drawing them), and
+//! one camera
 //! rendering frames serially at poses recorded from autopilot driving, on
 //! the default town and on CARLA's Town05 when `../shared/maps/carla` is
 //! present.
@@ -24,6 +27,9 @@ fn config(camera: bool) -> EnvConfig {
     EnvConfig { camera: CameraConfig { enabled: camera, ..Default::default() }, ..Default::default() }
 }
 
+/// NPC vehicles per env of the traffic cases.
+const VEHICLES: f64 = 30.0;
+
 /// Vehicle poses met while driving: 64 envs, every 10th step for 300 steps.
 fn poses(world: &Arc<World>) -> Vec<(Vec2, f64)> {
     let (mut b, mut acts) = batch(world, config(false), N, 0);
@@ -45,9 +51,14 @@ fn bench_camera(c: &mut Criterion) {
     let town = Arc::new(World::town(coral_sim::town::DEFAULT_PRESET, 0).expect("default town builds"));
     let mut g = c.benchmark_group("camera_batch_step_64");
     g.throughput(Throughput::Elements(N as u64));
-    for camera in [false, true] {
-        let (mut b, mut acts) = batch(&town, config(camera), N, 0);
-        let name = if camera { "camera_on" } else { "camera_off" };
+    for (traffic, camera) in [(false, false), (false, true), (true, false), (true, true)] {
+        let mut cfg = config(camera);
+        if traffic {
+            let km = town.traffic_tables(0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m).spawn.driving_km;
+            cfg.traffic.vehicles_per_km = VEHICLES / km;
+        }
+        let (mut b, mut acts) = batch(&town, cfg, N, 0);
+        let name = format!("{}camera_{}", if traffic { "traffic_" } else { "" }, if camera { "on" } else { "off" });
         g.bench_function(name, |bench| bench.iter_custom(|iters| timed_steps(&mut b, &mut acts, iters)));
     }
     g.finish();

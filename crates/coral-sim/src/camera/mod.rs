@@ -6,8 +6,8 @@
 //!
 //! The world is flat ground plus the scene's obstacles and the agents'
 //! bodies, each a convex footprint extruded from the ground to its
-//! `height_m` (curbs are not drawn: at 0.15 m they are part of the ground). The camera sits
-//! `mount_forward_m` ahead of the vehicle's body centre along its heading,
+//! `height_m` (curbs are not drawn: at 0.15 m they are part of the
+//! ground). The camera sits `mount_forward_m` ahead of the vehicle's body centre along its heading,
 //! `mount_height_m` above the ground, pitched by `pitch_deg` (CARLA's sign:
 //! positive looks up), no roll. Pixels are square; the horizontal field of
 //! view `hfov_deg` spans the image width, so the focal length is
@@ -40,7 +40,10 @@
 //!   in the same per-column depth order, so a building hides an NPC behind
 //!   it and an NPC hides the building behind it. They are few (tens per
 //!   env), so a distance cull replaces the BVH query. Ties in depth go to
-//!   the obstacle (agent ids follow the obstacle ids).
+//!   the obstacle (agent ids follow the obstacle ids). As for any obstacle
+//!   a column shows a body's near face only: the roof of a body lower than
+//!   the camera (an NPC car, 1.5 m, under the 1.7 m camera) is not drawn,
+//!   which leaves ground in about one row above a car 8 m ahead.
 //! * **Range.** `max_range_m` is a far plane: ground and obstacle points
 //!   more than `max_range_m` ahead of the camera (horizontal distance along
 //!   the heading, so that a whole image row is in or out) are not drawn and
@@ -61,11 +64,14 @@
 //! # Cost
 //!
 //! No allocation per frame once the per-column hit lists have grown to the
-//! scene's (and the traffic's) density (`tests/camera_no_alloc.rs`). `benches/camera.rs` on the
-//! 2-core development machine: 42 us per 160 x 80 frame on the default
+//! scene's (and the traffic's) density (`tests/camera_no_alloc.rs`).
+//! `benches/camera.rs` on the 2-core development machine: 42 us per 160 x 80 frame on the default
 //! town, 59 us on Town05, about half of it ground lookups; a batch step of
 //! 64 envs with the camera 2.5 ms (26,000 frames/s). With the camera off,
-//! nothing is built or rendered.
+//! nothing is built or rendered. Agents add a distance test each and, in
+//! view, one ray per covered column: with 30 NPCs per env the camera's
+//! share of a batch step was within the noise of the static one (measured
+//! under load; see the `traffic_camera_*` cases).
 
 pub mod raster;
 
@@ -449,7 +455,15 @@ impl Camera {
     }
 
     /// Paints every obstacle and agent pixel; leaves the others [`UNSET`].
-    fn draw_obstacles(&mut self, world: &World, agents: &[AgentBody], cam: Vec2, fwd: Vec2, left: Vec2, out: &mut [u8]) {
+    fn draw_obstacles(
+        &mut self,
+        world: &World,
+        agents: &[AgentBody],
+        cam: Vec2,
+        fwd: Vec2,
+        left: Vec2,
+        out: &mut [u8],
+    ) {
         let scene = &world.scene;
         let range = self.cfg.max_range_m;
         let far = cam + fwd * range;
