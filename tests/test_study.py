@@ -79,7 +79,6 @@ def test_bad_study_file_names_the_file_and_field(tmp_path: Path, change: tuple[s
 
 
 @needs_maps
-@needs_maps
 @pytest.mark.parametrize("name", sorted(p.name for p in STUDY_DIR.glob("*.toml")))
 def test_every_shipped_study_file_loads_and_expands(name: str) -> None:
     jobs = expand(load_study(STUDY_DIR / name))

@@ -297,6 +297,12 @@ TUNED = [
     ("coral-governor-redstop.toml", "coral-governor.toml", "reward.safety.red_stop_decel_mps2"),
     ("coral-stopline.toml", "coral.toml", "train.stop_line_observation"),
     ("coral-lookahead.toml", "coral.toml", "reward.route.waypoint_lookahead_m"),
+    ("coral-accel.toml", "coral.toml", "ppo.action_space"),
+    ("coral-beta.toml", "coral-accel.toml", "ppo.action_dist"),
+    ("coral-squashed.toml", "coral-accel.toml", "ppo.action_dist"),
+    ("coral-clipinf.toml", "coral.toml", "ppo.clip_reward"),
+    ("coral-1env.toml", "coral.toml", "train.n_envs"),
+    ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),
 ]
 
 

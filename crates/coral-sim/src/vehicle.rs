@@ -1580,6 +1580,40 @@ mod tests {
         }
     }
 
+    /// Bang-bang steering (full lock one way, then the other, as the paper
+    /// config's deterministic policies steer) at speeds below, in and above
+    /// the kinematic blend band: the body's lateral acceleration stays
+    /// within the friction ellipse's largest axis. The margin is the
+    /// step-difference estimate of `lateral_accel_mps2` during a lock-to-lock
+    /// swing (the sweep's worst is 1.19 g against 1.064 g).
+    #[test]
+    fn bang_bang_steering_in_and_around_the_blend_band_stays_within_friction() {
+        let p = VehicleParams::dynamic();
+        let bound = 1.15 * p.longitudinal_mu_ratio * p.mu * G;
+        let mut worst = (0.0f64, 0.0, 0usize, 0.0f32);
+        for v0 in [1.0, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 5.5, 6.0, 8.0] {
+            for period in [1usize, 2, 3, 4, 6, 10, 20] {
+                for thr in [0.0f32, 0.5, 1.0] {
+                    let mut v = Vehicle::new(p).unwrap();
+                    v.reset(Vec2::zeros(), 0.0, v0).unwrap();
+                    for k in 0..400usize {
+                        let steer = if (k / period) % 2 == 0 { 1.0 } else { -1.0 };
+                        // Hold about v0: brake lightly once 0.5 m/s above it.
+                        let (t, b) = if v.state().speed_mps > v0 + 0.5 { (0.0, 0.3) } else { (thr, 0.0) };
+                        v.step(Action { steer, throttle: t, brake: b }).unwrap();
+                        let a = v.state().lateral_accel_mps2.abs();
+                        if a > worst.0 {
+                            worst = (a, v0, period, thr);
+                        }
+                    }
+                }
+            }
+        }
+        eprintln!("bang-bang sweep: worst |a_lat| {:.2} g (v0 {} m/s, period {} steps, throttle {})", worst.0 / G, worst.1,
+                  worst.2, worst.3);
+        assert!(worst.0 <= bound, "{:.2} g", worst.0 / G);
+    }
+
     #[test]
     fn coasting_never_gains_energy_even_while_steering() {
         for period_steps in [7usize, 20, 60] {
