@@ -19,6 +19,16 @@ pub struct AutopilotView<'a> {
     pub vehicle: &'a Vehicle,
     /// State of the light at the next stop line and the route distance to it.
     pub light: Option<(LightState, f64)>,
+    /// The nearest other road user ahead on the route: bumper-to-bumper
+    /// gap (m, <= 0 when the bodies overlap along the route) and its speed
+    /// (m/s); `Q::AgentAheadDistance` and `Q::AgentClosingSpeed` carry the
+    /// same. None without traffic.
+    pub agent_ahead: Option<(f64, f64)>,
+    /// Route distance to the first junction conflict zone ahead that the
+    /// ego does not hold in the traffic's reservation, m (see
+    /// [`crate::traffic::Traffic::ego_zone_wait_m`]): the autopilot yields
+    /// there as at a red stop line. None without traffic.
+    pub zone_wait_m: Option<f64>,
 }
 
 /// Tuning of the autopilot; units in the names.
@@ -46,6 +56,15 @@ pub struct AutopilotParams {
     pub preview_m: f64,
     /// Proportional gain from speed error to desired acceleration, 1/s.
     pub speed_gain: f64,
+    /// Following the agent ahead (an IDM with the target speed as its
+    /// desired speed and `comfort_decel_mps2` as b): time headway T, s.
+    pub follow_time_headway_s: f64,
+    /// Gap kept to a stopped agent ahead (the IDM's s0), m. Larger than the
+    /// NPCs' 2 m: the ego's gap is measured along the route, which cuts the
+    /// corners the bodies do not.
+    pub follow_min_gap_m: f64,
+    /// The IDM's maximum acceleration a, m/s^2.
+    pub follow_accel_mps2: f64,
 }
 
 impl Default for AutopilotParams {
@@ -62,6 +81,9 @@ impl Default for AutopilotParams {
             lookahead_max_m: 10.0,
             preview_m: 25.0,
             speed_gain: 1.0,
+            follow_time_headway_s: 1.5,
+            follow_min_gap_m: 3.0,
+            follow_accel_mps2: 1.5,
         }
     }
 }
@@ -121,6 +143,13 @@ pub fn autopilot_action(view: &AutopilotView<'_>, params: &AutopilotParams) -> A
             stop_room = Some(d - params.stop_margin_m);
         }
     }
+    // Yield before a junction zone another road user holds (once inside
+    // one, go on: stopping there blocks it).
+    if let Some(d) = view.zone_wait_m.filter(|&d| d > -0.5) {
+        v_target = v_target.min(stop_before(d));
+        let room = d - params.stop_margin_m;
+        stop_room = Some(stop_room.map_or(room, |r: f64| r.min(room)));
+    }
 
     // Desired acceleration: track the target speed, and where a stop is
     // planned brake at least as hard as the stop needs (a P-term alone lags
@@ -131,6 +160,21 @@ pub fn autopilot_action(view: &AutopilotView<'_>, params: &AutopilotParams) -> A
             a_des = a_des.min(-v * v / (2.0 * room));
         } else {
             a_des = -vp.max_brake_decel_mps2;
+        }
+    }
+    // Follow the agent ahead: the IDM's interaction term on top of the
+    // target speed (its free term is the P-term above), so that without an
+    // agent ahead nothing changes.
+    if let Some((gap, v_lead)) = view.agent_ahead {
+        let (a, b) = (params.follow_accel_mps2, params.comfort_decel_mps2);
+        let s_star = params.follow_min_gap_m + (v * params.follow_time_headway_s + v * (v - v_lead) / (2.0 * (a * b).sqrt())).max(0.0);
+        let r = s_star / gap.max(1e-3);
+        let v0 = v_target.max(0.1);
+        let a_idm = a * (1.0 - (v / v0).powi(4) - r * r);
+        a_des = a_des.min(a_idm);
+        if gap < params.follow_min_gap_m && v_lead < 0.5 {
+            // Closer to a stopped agent than the gap to keep: hold still.
+            v_target = 0.0;
         }
     }
     // Invert the vehicle model: drive force against resistances, or brake.

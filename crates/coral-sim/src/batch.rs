@@ -688,6 +688,9 @@ mod tests {
         c.stage.d_min_m = 70.0;
         c.stage.d_max_m = 100.0;
         c.traffic.vehicles_per_km = 12.0;
+        // Half the episodes with a vehicle stalled on the route (the grid
+        // has no kerb lanes, so no parked ones).
+        c.traffic.stalled_probability = 0.5;
         c
     }
 

@@ -163,6 +163,13 @@ pub struct EnvConfig {
     pub stuck_speed_mps: f64,
     /// Evaluation-mode stuck termination, steps.
     pub eval_stuck_steps: u32,
+    /// The stuck counter does not count while the ego waits for another road
+    /// user: a stopped agent (below `stuck_speed_mps`) ahead on the route
+    /// within this bumper gap, or a junction zone held by another that
+    /// starts within this route distance (the traffic's reservation), m.
+    /// Like waiting at a red light in the stop zone. Without traffic there is
+    /// neither, so the paper's protocol is unchanged.
+    pub queue_gap_m: f64,
     /// Obstacles lower than this do not collide (curbs are 0.15 m: the car
     /// mounts them, as in CARLA), m.
     pub collision_min_height_m: f64,
@@ -198,6 +205,7 @@ impl Default for EnvConfig {
             stop_zone_m: 20.0,
             stuck_speed_mps: 0.15,
             eval_stuck_steps: 600,
+            queue_gap_m: 8.0,
             collision_min_height_m: 0.3,
             lane_departure_m: None,
             overspeed_mps: None,
@@ -233,6 +241,7 @@ impl EnvConfig {
             ("stop_zone_m", self.stop_zone_m),
             ("stuck_speed_mps", self.stuck_speed_mps),
             ("collision_min_height_m", self.collision_min_height_m),
+            ("queue_gap_m", self.queue_gap_m),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(SimError::config(f, v, "must be finite and > 0"));

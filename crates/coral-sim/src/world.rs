@@ -69,7 +69,7 @@ impl World {
         if let Some((_, t)) = cache.iter().find(|(k, _)| *k == key) {
             return t.clone();
         }
-        let t = Arc::new(TrafficTables::build(&self.map, half_length_m, half_width_m));
+        let t = Arc::new(TrafficTables::build(&self.map, &self.scene, half_length_m, half_width_m));
         cache.push((key, t.clone()));
         t
     }

@@ -1,5 +1,5 @@
-//! An env step with traffic (30 NPC vehicles on the default town, the
-//! LiDAR seeing them) must not allocate: a counting global allocator (this
+//! An env step with traffic (30 NPC vehicles on the default town, a
+//! stalled one in most episodes, the LiDAR seeing them) must not allocate: a counting global allocator (this
 //! test binary only) checks it over many steps. Resets, which sample an
 //! episode and place the NPCs, are not counted.
 
@@ -22,6 +22,9 @@ fn a_step_with_traffic_does_not_allocate() {
     let mut cfg = EnvConfig::default();
     let km = world.traffic_tables(0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m).spawn.driving_km;
     cfg.traffic.vehicles_per_km = 30.0 / km;
+    // A stalled vehicle in most episodes (one more NPC), so that stalls and
+    // the ego's zone reservation run too.
+    cfg.traffic.stalled_probability = 0.8;
     let mut env = Env::new(world, cfg).unwrap();
     assert_eq!(env.vehicle_count(), 30);
     let mut obs = vec![0.0f32; env.obs_dim()];
@@ -47,7 +50,7 @@ fn a_step_with_traffic_does_not_allocate() {
         }
         seen = seen.max(env.traffic().bodies().len());
     }
-    assert_eq!(seen, 30);
+    assert!((30..=31).contains(&seen), "{seen} bodies");
     assert!(steps > 2000);
     assert_eq!(counted, 0, "{counted} allocations in {steps} steps with traffic");
 }

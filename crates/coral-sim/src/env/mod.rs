@@ -128,6 +128,9 @@ pub struct Env {
     traffic: Traffic,
     /// The route's lanes as runs of route distance (for the agent ahead).
     route_runs: Vec<RouteRun>,
+    /// The nearest agent ahead on the route after the last reset or step:
+    /// bumper gap (m) and speed (m/s).
+    agent_ahead: Option<(f64, f64)>,
 }
 
 impl Env {
@@ -169,6 +172,7 @@ impl Env {
             collision_kind: None,
             traffic,
             route_runs: Vec::with_capacity(64),
+            agent_ahead: None,
         })
     }
 
@@ -276,12 +280,13 @@ impl Env {
         crate::traffic::route_runs(&episode.route, &mut self.route_runs);
         let n_vehicles = self.vehicle_count();
         let fp = self.vehicle.footprint();
-        let tables = (n_vehicles > 0).then(|| self.world.traffic_tables(fp.half_length_m, fp.half_width_m));
+        let tables = Traffic::needs_tables(&self.cfg.traffic, n_vehicles).then(|| self.world.traffic_tables(fp.half_length_m, fp.half_width_m));
         self.hits.clear();
         map.lanes_at(&st.position, &mut self.hits);
-        let on_route = EgoRoute { route: Some(&episode.route), s_m: self.proj.s };
+        let on_route = EgoRoute { route: Some(&episode.route), s_m: self.proj.s, runs: &self.route_runs, light: None };
         self.traffic.reset(map, tables, n_vehicles, episode.traffic_seed(), &EgoState::new(&fp, st.speed_mps, &self.hits),
                            &on_route);
+        self.agent_ahead = self.traffic.nearest_on_route(&self.route_runs, self.proj.s, fp.half_length_m);
         self.episode = Some(episode);
         self.write_obs(obs)
     }
@@ -370,7 +375,8 @@ impl Env {
         }
         // The other road users move after the ego, seeing where it is now.
         let fp = self.vehicle.footprint();
-        let on_route = EgoRoute { route: Some(route), s_m: proj.s };
+        let light = self.light_ahead().map(|(state, d, _)| (state, d));
+        let on_route = EgoRoute { route: Some(route), s_m: proj.s, runs: &self.route_runs, light };
         self.traffic.step(map, self.cfg.vehicle.dt_s, self.time_s, &ep.light_offsets_s,
                           &EgoState::new(&fp, st.speed_mps, &self.hits), &on_route);
 
@@ -434,23 +440,25 @@ impl Env {
         self.lane_invasions += invasions;
 
         // Collision of the footprint with anything tall enough: the scene
-        // first, then the agents.
+        // first, then the agents. A parked vehicle is hit like an obstacle
+        // (kind static): it is part of the street, not of the traffic.
+        let me = crate::traffic::junction::Obb::new(fp.center, fp.yaw_rad, fp.half_length_m, fp.half_width_m);
+        let hits = |bodies: &[crate::traffic::AgentBody]| {
+            bodies.iter().any(|b| b.height_m >= self.cfg.collision_min_height_m && me.overlaps(&b.obb()))
+        };
         let collision_kind = if world
             .scene
             .first_overlap(fp.center, fp.half_length_m, fp.half_width_m, fp.yaw_rad, self.cfg.collision_min_height_m)
             .is_some()
+            || hits(self.traffic.parked_bodies())
         {
             Some(CollisionKind::Static)
         } else {
-            let me = crate::traffic::junction::Obb::new(fp.center, fp.yaw_rad, fp.half_length_m, fp.half_width_m);
-            self.traffic
-                .bodies()
-                .iter()
-                .any(|b| b.height_m >= self.cfg.collision_min_height_m && me.overlaps(&b.obb()))
-                .then_some(CollisionKind::Vehicle)
+            hits(self.traffic.moving_bodies()).then_some(CollisionKind::Vehicle)
         };
         let collision = collision_kind.is_some();
         let ahead = self.traffic.nearest_on_route(&self.route_runs, proj.s, fp.half_length_m);
+        self.agent_ahead = ahead;
 
         // Traffic light at the next stop line on the route.
         let mut red_violation = false;
@@ -520,8 +528,12 @@ impl Env {
         bump(&mut self.off_road_steps, off_road);
         bump(&mut self.off_route_steps, off_route);
         bump(&mut self.opposite_steps, opposite);
-        // Waiting at a red light inside the stop zone is not being stuck.
-        bump(&mut self.stuck_steps, st.speed_mps < self.cfg.stuck_speed_mps && !in_stop_zone);
+        // Waiting at a red light inside the stop zone is not being stuck, nor
+        // is waiting for another road user: a stopped agent just ahead on the
+        // route, or a junction zone another holds just ahead.
+        let queued = ahead.is_some_and(|(gap, v)| gap <= self.cfg.queue_gap_m && v < self.cfg.stuck_speed_mps)
+            || self.traffic.ego_zone_wait_m(proj.s).is_some_and(|d| (-0.5..=self.cfg.queue_gap_m).contains(&d));
+        bump(&mut self.stuck_steps, st.speed_mps < self.cfg.stuck_speed_mps && !in_stop_zone && !queued);
         self.off_route_total += off_route as u32;
         self.sum_abs_lateral += dev;
 
@@ -715,6 +727,8 @@ impl Env {
             s_m: self.proj.s,
             vehicle: &self.vehicle,
             light,
+            agent_ahead: self.agent_ahead,
+            zone_wait_m: self.traffic.ego_zone_wait_m(self.proj.s),
         })
     }
 }

@@ -583,3 +583,68 @@ fn hitting_a_static_obstacle_is_a_static_collision_and_no_agent_is_ahead() {
     assert_eq!(r.q(Q::CollisionKind), CollisionKind::Static as u8 as f32);
     assert_eq!(r.env.summary().unwrap().collision_kind, Some(CollisionKind::Static));
 }
+
+/// The autopilot behind a vehicle stalled 40 s on its route, in evaluation
+/// mode with a 200-step (10 s) stuck criterion; `queue_gap_m` as given.
+fn wait_behind_a_stall(queue_gap_m: f64) -> (Option<TerminationReason>, u32) {
+    let w = world(test_maps::straight_road(400.0, 1), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(250.0, -1.75), 0.0, 0.0, vec![]);
+    let mut cfg = EnvConfig { mode: Mode::Eval, eval_stuck_steps: 200, queue_gap_m, ..Default::default() };
+    cfg.traffic.stalled_probability = 1.0;
+    cfg.traffic.stalled_duration_s = [40.0, 40.0];
+    let mut r = Run::new(&w, cfg, ep);
+    assert_eq!(r.env.traffic().n_vehicles(), 1, "the stalled vehicle alone");
+    let mut stopped_steps = 0;
+    for _ in 0..5000 {
+        let a = crate::agents::autopilot_action(&r.env.autopilot_view().unwrap(), &Default::default());
+        let reason = r.env.step(a, &mut r.obs, &mut r.q).unwrap();
+        stopped_steps += (r.q(Q::Speed) < 0.15) as u32;
+        if reason.is_some() {
+            return (reason, stopped_steps);
+        }
+    }
+    (None, stopped_steps)
+}
+
+#[test]
+fn waiting_behind_a_stalled_vehicle_is_not_stuck_in_evaluation() {
+    let (reason, stopped) = wait_behind_a_stall(8.0);
+    assert_eq!(reason, Some(TerminationReason::Goal));
+    // It waited far longer than the stuck criterion's 200 steps.
+    assert!(stopped > 300, "stopped {stopped} steps");
+    // With a queue gap below the autopilot's 3 m following gap the wait
+    // counts, and the episode ends as stuck.
+    let (reason, _) = wait_behind_a_stall(1.0);
+    assert_eq!(reason, Some(TerminationReason::Stuck));
+}
+
+#[test]
+fn hitting_a_parked_vehicle_is_a_static_collision() {
+    // A parking lane along the eastbound lane's kerb (the eastbound lane
+    // is at y = -1.75, 3.5 m wide: the parking lane's centre at -4.75).
+    use crate::map::{LaneSpec, LaneType};
+    let o = NetOpts { lights: false, sidewalks: false, ..Default::default() };
+    let mut spec = test_maps::network("kerb", &[Vec2::new(0.0, 0.0), Vec2::new(400.0, 0.0)], &[(0, 1)], &o);
+    let line = test_maps::subdivide(Vec2::new(0.0, -4.75), Vec2::new(400.0, -4.75), 5.0);
+    spec.lanes.push(LaneSpec::plain(900, -9, LaneType::Parking, line, 2.5, 13.9));
+    let w = world(spec, vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(380.0, -1.75), 0.0, 0.0, vec![]);
+    let mut cfg = EnvConfig::default();
+    cfg.traffic.parked_per_km = 40.0;
+    let mut r = Run::new(&w, cfg, ep);
+    let parked = r.env.traffic().parked_bodies().len();
+    assert!(parked >= 10, "{parked} parked");
+    // Veer right into the parking lane, then drive along it.
+    let mut reason = None;
+    for k in 0..2000 {
+        let st = *r.env.vehicle().state();
+        let steer = if k < 60 && st.position.y > -4.5 { -0.15 } else { (-2.0 * st.yaw_rad - 0.5 * (st.position.y + 4.75)).clamp(-1.0, 1.0) as f32 };
+        reason = r.step(steer, cruise(&r, 4.0), 0.0);
+        if reason.is_some() {
+            break;
+        }
+    }
+    assert_eq!(reason, Some(TerminationReason::Collision));
+    assert_eq!(r.env.summary().unwrap().collision_kind, Some(CollisionKind::Static));
+    assert!(r.env.vehicle().state().position.y < -3.0, "it hit the kerb side");
+}

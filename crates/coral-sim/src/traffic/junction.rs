@@ -71,6 +71,14 @@ impl Obb {
         self.half_length_m.hypot(self.half_width_m)
     }
 
+    /// The four corners: front right, front left, rear left, rear right.
+    pub fn corners(&self) -> [Vec2; 4] {
+        let f = self.dir * self.half_length_m;
+        let l = left_normal(&self.dir) * self.half_width_m;
+        let c = self.center;
+        [c + f - l, c + f + l, c - f + l, c - f - l]
+    }
+
     /// Separating-axis test (touching counts as overlap).
     #[inline]
     pub fn overlaps(&self, o: &Obb) -> bool {

@@ -45,11 +45,46 @@
 //!   none.
 //! * An ego whose centre is on no driving lane is not seen as a leader
 //!   (NPCs may then drive into it: a collision of the ego's episode).
-//! * NPCs do not change lanes, overtake or yield to the ego at junctions
-//!   (the ego reserves nothing); a gridlock is broken by the stuck respawn.
+//! * NPCs do not change lanes or overtake; a gridlock is broken by the
+//!   stuck respawn.
+//!
+//! # The ego in the reservation
+//!
+//! The ego takes part in the zone reservation along its route, with the
+//! NPCs' rule (a request a little more than its braking distance before the
+//! first zone, at the head of its queue, not while a red light stops it
+//! first, all or nothing, served first come): the zones it holds keep NPCs
+//! out, and [`Traffic::ego_zone_wait_m`] says where the first zone it does
+//! not hold begins, which the reference autopilot stops before (a policy
+//! may ignore it; the NPCs still keep out of what it holds). Its holds are
+//! released once its centre's route distance passes a zone.
+//!
+//! # Parked and stalled vehicles
+//!
+//! * Parked vehicles ([`TrafficConfig::parked_per_km`]) stand on kerb lanes
+//!   wholly off the driving surface ([`parking`] has the rule); they never
+//!   move, are seen by the LiDAR, and hitting one is a collision of kind
+//!   `static` (an obstacle, as the scene's are). They come first in
+//!   [`Traffic::bodies`] ([`Traffic::parked_bodies`]).
+//! * A stalled vehicle ([`TrafficConfig::stalled_probability`], drawn per
+//!   episode) is one more NPC placed stopped on the ego's route ahead, in
+//!   its lane outside junctions; it stays for a duration drawn from
+//!   [`TrafficConfig::stalled_duration_s`] (from the episode start) and
+//!   then drives on as any NPC. The ego and NPCs behind it queue (IDM; NPCs
+//!   do not overtake). While stalled it asks for no zones, and its stopped
+//!   time does not count towards `stuck_respawn_s`, so the stuck respawn
+//!   cannot remove it early; NPCs queued behind it do count theirs and
+//!   respawn after `stuck_respawn_s` (90 s, beyond the default longest
+//!   stall of 45 s). The env's stuck counter does not count while the ego
+//!   waits behind a stopped agent (see `EnvConfig::queue_gap_m`).
+//!
+//! Both draw from their own streams of the episode's traffic seed, so they
+//! replay from the episode spec, and turning them on leaves the NPCs' own
+//! draws as they were.
 
 pub mod idm;
 pub mod junction;
+pub mod parking;
 pub mod spawn;
 
 use rand::RngExt;
@@ -64,7 +99,9 @@ use crate::route::Route;
 use crate::vehicle::Footprint;
 pub use idm::IdmParams;
 use junction::{ConflictTable, Obb};
+use parking::ParkingTable;
 use spawn::SpawnTable;
+use crate::scene::Scene;
 
 /// How far ahead an NPC plans its path and looks for leaders, m.
 pub const LOOKAHEAD_M: f64 = 80.0;
@@ -83,12 +120,35 @@ pub const MAX_VEHICLES_PER_KM: f64 = 150.0;
 /// Height of an NPC vehicle's body, m (what the LiDAR's height filter sees).
 pub const VEHICLE_HEIGHT_M: f64 = 1.5;
 
+/// Largest accepted parked density, vehicles per km of kerb (bumper to
+/// bumper is about 200).
+pub const MAX_PARKED_PER_KM: f64 = 150.0;
+
+/// Streams of the traffic seed (the NPCs use stream 0).
+const PARKED_STREAM: u64 = 1;
+const STALL_STREAM: u64 = 2;
+
+/// Parked bodies keep at least this much between bumpers, m.
+const PARKED_GAP_M: f64 = 1.0;
+
+/// A stalled vehicle stands at least this far before the route's end
+/// (beyond its body and the ego's), m: the goal is not under it.
+const STALL_GOAL_CLEAR_M: f64 = 5.0;
+
 /// A stop before a stop line or zone leaves this much to spare, m.
 const STOP_MARGIN_M: f64 = 0.5;
 
 /// Extra distance beyond the braking distance at which an NPC asks for the
 /// zones ahead, m.
 const REQUEST_MARGIN_M: f64 = 8.0;
+
+/// NPCs within this distance of the ego check whether its body reaches
+/// over their path, m.
+const EGO_BODY_CHECK_M: f64 = 30.0;
+
+/// A corner of the ego this close to an NPC's body width of its path's
+/// centreline counts as on its path, m.
+const EGO_BODY_MARGIN_M: f64 = 0.2;
 
 /// Below this speed an NPC counts as stopped, m/s.
 const STOPPED_MPS: f64 = 0.1;
@@ -115,6 +175,19 @@ pub struct TrafficConfig {
     /// Firmest deceleration the yellow-light decision counts on, m/s^2 (the
     /// autopilot's `yellow_decel_mps2`).
     pub yellow_decel_mps2: f64,
+    /// Parked vehicles per km of kerb space (see [`parking`]); 0 (the
+    /// default): none. Maps without kerb lanes have none whatever the value.
+    pub parked_per_km: f64,
+    /// Probability that an episode has a stalled vehicle on the ego's route
+    /// ahead, in [0, 1]; 0 (the default): never.
+    pub stalled_probability: f64,
+    /// Range the stall's duration is drawn from (uniform), s, counted from
+    /// the episode's start; [lo, hi] with 0 <= lo <= hi.
+    pub stalled_duration_s: [f64; 2],
+    /// Route distance ahead of the ego's start the stalled vehicle's centre
+    /// is drawn from (uniform, and at most the route's length less the two
+    /// bodies and a margin), m.
+    pub stalled_ahead_m: [f64; 2],
 }
 
 impl Default for TrafficConfig {
@@ -126,6 +199,10 @@ impl Default for TrafficConfig {
             ego_clear_ahead_m: 40.0,
             stuck_respawn_s: 90.0,
             yellow_decel_mps2: 6.0,
+            parked_per_km: 0.0,
+            stalled_probability: 0.0,
+            stalled_duration_s: [15.0, 45.0],
+            stalled_ahead_m: [40.0, 100.0],
         }
     }
 }
@@ -145,6 +222,19 @@ impl TrafficConfig {
                 return Err(SimError::config(f, v, "must be finite and > 0"));
             }
         }
+        let v = self.parked_per_km;
+        if !(v.is_finite() && (0.0..=MAX_PARKED_PER_KM).contains(&v)) {
+            return Err(SimError::config("traffic.parked_per_km", v, format!("must be in [0, {MAX_PARKED_PER_KM}] vehicles per km of kerb")));
+        }
+        let v = self.stalled_probability;
+        if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+            return Err(SimError::config("traffic.stalled_probability", v, "must be in [0, 1] (per episode)"));
+        }
+        for (f, [lo, hi]) in [("traffic.stalled_duration_s", self.stalled_duration_s), ("traffic.stalled_ahead_m", self.stalled_ahead_m)] {
+            if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo <= hi) {
+                return Err(SimError::config(f, format!("[{lo}, {hi}]"), "must be a range [lo, hi] with 0 <= lo <= hi"));
+            }
+        }
         Ok(())
     }
 }
@@ -157,7 +247,9 @@ pub fn check_density(field: &str, v: f64) -> Result<()> {
     Ok(())
 }
 
-/// What an agent is; pedestrians join in a later phase.
+/// What an agent is; pedestrians (a circle body) join in a later phase.
+/// Whether a vehicle moves is not its kind: parked ones are
+/// [`Traffic::parked_bodies`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AgentKind {
@@ -190,13 +282,15 @@ impl AgentBody {
 pub struct TrafficTables {
     pub conflicts: ConflictTable,
     pub spawn: SpawnTable,
+    pub parking: ParkingTable,
 }
 
 impl TrafficTables {
-    pub fn build(map: &Map, half_length_m: f64, half_width_m: f64) -> TrafficTables {
+    pub fn build(map: &Map, scene: &Scene, half_length_m: f64, half_width_m: f64) -> TrafficTables {
         let conflicts = ConflictTable::build(map, half_length_m, half_width_m);
         let spawn = SpawnTable::build(map, half_length_m);
-        TrafficTables { conflicts, spawn }
+        let parking = ParkingTable::build(map, scene, half_length_m, half_width_m);
+        TrafficTables { conflicts, spawn, parking }
     }
 }
 
@@ -211,6 +305,12 @@ pub struct TrafficStats {
     pub failed_spawns: u64,
     /// Zone groups too large to grant.
     pub oversized_groups: u64,
+    /// Parked vehicles that found no free kerb spot.
+    pub failed_parked: u64,
+    /// Episodes drawn to have a stalled vehicle, and those of them where no
+    /// spot on the route ahead was free (no stall then).
+    pub stalls: u64,
+    pub failed_stalls: u64,
 }
 
 /// One NPC vehicle.
@@ -234,6 +334,8 @@ struct Npc {
     granted: [u32; MAX_GRANTS],
     n_granted: usize,
     stopped_s: f64,
+    /// Time left of a stall, s (> 0: stalled, standing still).
+    stall_s: f64,
     /// Centreline segment of `s` on path[0] (usize::MAX: unknown).
     seg: usize,
 }
@@ -255,6 +357,7 @@ impl Npc {
             granted: [0; MAX_GRANTS],
             n_granted: 0,
             stopped_s: 0.0,
+            stall_s: 0.0,
             seg: usize::MAX,
         }
     }
@@ -330,11 +433,22 @@ impl<'a> EgoState<'a> {
     }
 }
 
-/// Where the ego is on its route (for keeping spawns out of its way).
+/// Where the ego is on its route (for keeping spawns out of its way and
+/// for its zone reservation).
 #[derive(Debug, Clone, Copy)]
 pub struct EgoRoute<'a> {
     pub route: Option<&'a Route>,
     pub s_m: f64,
+    /// The route's runs ([`route_runs`]); empty: the ego reserves nothing.
+    pub runs: &'a [RouteRun],
+    /// The ego's next stop line: its light's state and the route distance
+    /// to it, m.
+    pub light: Option<(LightState, f64)>,
+}
+
+impl EgoRoute<'_> {
+    /// No route: nothing is kept clear for the ego, which reserves nothing.
+    pub const NONE: EgoRoute<'static> = EgoRoute { route: None, s_m: 0.0, runs: &[], light: None };
 }
 
 /// A stretch of the ego's route along one lane: lane positions
@@ -390,8 +504,28 @@ pub struct Traffic {
     held: Vec<u16>,
     /// Per zone: the step a waiting earlier request claimed it.
     claimed: Vec<u32>,
+    /// Route distance of the exit of each zone the ego asks for (aligned
+    /// with its stretch of `want`).
+    ego_want_exit: Vec<f64>,
+    /// Where the ego's stretch of `want` begins.
+    ego_want_base: usize,
     step: u32,
     stats: TrafficStats,
+    /// Parked vehicles: the first `n_parked` of `bodies`.
+    n_parked: usize,
+    /// Zones the ego holds, with the route distance of each one's exit.
+    ego_granted: [(u32, f64); MAX_GRANTS],
+    ego_n_granted: usize,
+    /// Zones the ego's centre is in now (on any driving lane under it):
+    /// held whether granted or not, so that no NPC is granted a zone
+    /// conflicting with where the ego stands (a policy's ego that ignored
+    /// the reservation, or one that stopped late).
+    ego_occupied: [u32; MAX_GRANTS],
+    ego_n_occupied: usize,
+    ego_request_step: u32,
+    /// Route distance of the first zone ahead the ego does not hold (within
+    /// its request horizon), as of the last step.
+    ego_wait_d: Option<f64>,
 }
 
 impl Traffic {
@@ -413,8 +547,17 @@ impl Traffic {
             want: Vec::new(),
             held: Vec::new(),
             claimed: Vec::new(),
+            ego_want_exit: Vec::new(),
+            ego_want_base: 0,
             step: 0,
             stats: TrafficStats::default(),
+            n_parked: 0,
+            ego_granted: [(0, 0.0); MAX_GRANTS],
+            ego_n_granted: 0,
+            ego_occupied: [0; MAX_GRANTS],
+            ego_n_occupied: 0,
+            ego_request_step: u32::MAX,
+            ego_wait_d: None,
         })
     }
 
@@ -426,9 +569,33 @@ impl Traffic {
         self.stats
     }
 
-    /// The agents' bodies after the last reset or step (active ones only).
+    /// The agents' bodies after the last reset or step (active ones only):
+    /// the parked vehicles first, then the moving ones.
     pub fn bodies(&self) -> &[AgentBody] {
         &self.bodies
+    }
+
+    /// The parked vehicles' bodies.
+    pub fn parked_bodies(&self) -> &[AgentBody] {
+        &self.bodies[..self.n_parked]
+    }
+
+    /// The bodies of the vehicles that drive (stalled ones included).
+    pub fn moving_bodies(&self) -> &[AgentBody] {
+        &self.bodies[self.n_parked..]
+    }
+
+    /// Whether an episode with `n_vehicles` NPCs needs the traffic tables.
+    pub fn needs_tables(cfg: &TrafficConfig, n_vehicles: usize) -> bool {
+        n_vehicles > 0 || cfg.parked_per_km > 0.0 || cfg.stalled_probability > 0.0
+    }
+
+    /// Route distance from the ego (as of the last step) to the first
+    /// conflict zone ahead on its route that it does not hold, m (negative:
+    /// its centre is already past the zone's start); None when it holds
+    /// every zone within its request horizon, or there is no traffic.
+    pub fn ego_zone_wait_m(&self, ego_s_m: f64) -> Option<f64> {
+        self.ego_wait_d.map(|d| d - ego_s_m)
     }
 
     /// Starts an episode's traffic: `n_vehicles` NPCs drawn from `seed`,
@@ -447,27 +614,125 @@ impl Traffic {
         self.step = 0;
         self.npcs.clear();
         self.bodies.clear();
-        if n_vehicles == 0 {
+        self.n_parked = 0;
+        self.ego_n_granted = 0;
+        self.ego_n_occupied = 0;
+        self.ego_request_step = u32::MAX;
+        self.ego_wait_d = None;
+        if !Self::needs_tables(&self.cfg, n_vehicles) {
             return;
         }
-        let tables = tables.expect("traffic tables for a positive vehicle count");
+        let tables = tables.expect("traffic tables where Traffic::needs_tables");
+        self.place_parked(&tables, map, seed, ego, route);
+        let mut stall_rng = ChaCha8Rng::seed_from_u64(seed);
+        stall_rng.set_stream(STALL_STREAM);
+        let stall = self.cfg.stalled_probability > 0.0 && stall_rng.random::<f64>() < self.cfg.stalled_probability;
+        let n = n_vehicles + stall as usize;
         let nz = tables.conflicts.len();
         self.held.clear();
         self.held.resize(nz, 0);
         self.claimed.clear();
         self.claimed.resize(nz, u32::MAX);
-        self.npcs.resize(n_vehicles, Npc::idle());
-        let cap = 2 * n_vehicles + 16;
+        self.npcs.resize(n, Npc::idle());
+        let cap = 2 * n + 16;
         self.occ.reserve(cap.saturating_sub(self.occ.capacity()));
-        self.plans.resize(n_vehicles, Plan::default());
-        self.requests.reserve(n_vehicles.saturating_sub(self.requests.capacity()));
+        self.plans.resize(n, Plan::default());
+        self.requests.reserve((n + 1).saturating_sub(self.requests.capacity()));
         self.want.reserve((4 * MAX_GRANTS).saturating_sub(self.want.capacity()));
-        self.bodies.reserve(n_vehicles.saturating_sub(self.bodies.capacity()));
+        self.ego_want_exit.reserve((4 * MAX_GRANTS).saturating_sub(self.ego_want_exit.capacity()));
+        self.bodies.reserve((self.n_parked + n).saturating_sub(self.bodies.capacity()));
+        if stall {
+            // Placed first, so that the other NPCs spawn clear of it.
+            self.stats.stalls += 1;
+            if !self.place_stalled(&tables, map, n_vehicles, &mut stall_rng, route) {
+                self.stats.failed_stalls += 1;
+                self.npcs.truncate(n_vehicles);
+            }
+        }
         for i in 0..n_vehicles {
             self.spawn(&tables, map, i, ego, route);
         }
         self.tables = Some(tables);
         self.write_bodies();
+    }
+
+    /// Places the episode's parked vehicles (stream [`PARKED_STREAM`] of
+    /// the traffic seed), clear of one another and of the ego's start and
+    /// goal.
+    fn place_parked(&mut self, tables: &TrafficTables, map: &Map, seed: u64, ego: &EgoState<'_>, route: &EgoRoute<'_>) {
+        let n = (self.cfg.parked_per_km * tables.parking.kerb_km).round() as usize;
+        if n == 0 {
+            return;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(PARKED_STREAM);
+        self.bodies.reserve(n.saturating_sub(self.bodies.capacity()));
+        let clear2 = self.cfg.spawn_clearance_m * self.cfg.spawn_clearance_m;
+        let goal = route.route.and_then(|r| r.waypoints.last()).map(|w| Vec2::new(w.x, w.y));
+        let (hl, hw) = (self.half_length_m, self.half_width_m);
+        for _ in 0..n {
+            let mut placed = false;
+            for _ in 0..64 {
+                let Some((lane, s)) = tables.parking.sample(&mut rng) else { break };
+                let (c, yaw) = parking::pose(map, lane, s);
+                if (c - ego.center).norm_squared() < clear2 || goal.is_some_and(|g| (c - g).norm_squared() < clear2) {
+                    continue;
+                }
+                let padded = Obb::new(c, yaw, hl + 0.5 * PARKED_GAP_M, hw);
+                if self.bodies.iter().any(|b| padded.overlaps(&Obb { half_length_m: hl + 0.5 * PARKED_GAP_M, ..b.obb() })) {
+                    continue;
+                }
+                self.bodies.push(AgentBody {
+                    kind: AgentKind::Vehicle,
+                    center: c,
+                    yaw_rad: yaw,
+                    dir: padded.dir,
+                    half_length_m: hl,
+                    half_width_m: hw,
+                    height_m: VEHICLE_HEIGHT_M,
+                    speed_mps: 0.0,
+                });
+                placed = true;
+                break;
+            }
+            if !placed {
+                self.stats.failed_parked += 1;
+            }
+        }
+        self.n_parked = self.bodies.len();
+    }
+
+    /// Puts NPC `i` stalled on the ego's route ahead: in a lane outside
+    /// junctions and conflict zones, `stalled_ahead_m` ahead of the ego.
+    /// False when no such spot was found.
+    fn place_stalled(&mut self, tables: &TrafficTables, map: &Map, i: usize, rng: &mut ChaCha8Rng, route: &EgoRoute<'_>) -> bool {
+        let Some(r) = route.route else { return false };
+        let hl = self.half_length_m;
+        let [lo, hi] = self.cfg.stalled_ahead_m;
+        let hi = hi.min(r.length_m() - route.s_m - 4.0 * hl - STALL_GOAL_CLEAR_M);
+        if hi < lo {
+            return false;
+        }
+        let wps = &r.waypoints;
+        for _ in 0..16 {
+            let d = route.s_m + lo + rng.random::<f64>() * (hi - lo);
+            let k = wps.partition_point(|w| w.distance_m <= d).saturating_sub(1);
+            let w = &wps[k];
+            let lane = map.lane(w.lane);
+            let s = w.s_lane_m + (d - w.distance_m);
+            let margin = hl + spawn::END_MARGIN_M;
+            if lane.kind != LaneType::Driving || lane.junction.is_some() || s < margin || s > lane.length() - margin {
+                continue;
+            }
+            if tables.conflicts.in_zone(w.lane, s, hl) {
+                continue;
+            }
+            self.put(map, i, w.lane, s, 0.0);
+            let [a, b] = self.cfg.stalled_duration_s;
+            self.npcs[i].stall_s = a + rng.random::<f64>() * (b - a);
+            return true;
+        }
+        false
     }
 
     /// The nearest agent ahead on the ego's route: its bumper-to-bumper
@@ -541,6 +806,7 @@ impl Traffic {
         n.s = s;
         n.v = v_mps;
         n.stopped_s = 0.0;
+        n.stall_s = 0.0;
         n.seg = usize::MAX;
         self.extend_path(map, i);
         self.update_pose(map, i);
@@ -605,6 +871,124 @@ impl Traffic {
         n.yaw = n.dir.y.atan2(n.dir.x);
     }
 
+    /// How many holds of zone `z` are the ego's (granted and occupied).
+    fn ego_holds(&self, z: u32) -> u16 {
+        self.ego_granted[..self.ego_n_granted].iter().any(|&(g, _)| g == z) as u16
+            + self.ego_occupied[..self.ego_n_occupied].contains(&z) as u16
+    }
+
+    /// The ego's part in the reservation: releases the zones its centre
+    /// has passed along the route and asks, by the NPCs' rule, for the
+    /// group of zones ahead on its route (see the module doc).
+    fn ego_request(&mut self, map: &Map, zones: &ConflictTable, ego: &EgoState<'_>, route: &EgoRoute<'_>) {
+        self.ego_wait_d = None;
+        for &z in &self.ego_occupied[..self.ego_n_occupied] {
+            self.held[z as usize] -= 1;
+        }
+        self.ego_n_occupied = 0;
+        for h in ego.hits {
+            if map.lane(h.lane).kind != LaneType::Driving {
+                continue;
+            }
+            for &z in zones.zones_on(h.lane) {
+                let zone = zones.zone(z);
+                if h.s >= zone.s0_m && h.s <= zone.s1_m && self.ego_n_occupied < MAX_GRANTS {
+                    self.held[z as usize] += 1;
+                    self.ego_occupied[self.ego_n_occupied] = z;
+                    self.ego_n_occupied += 1;
+                }
+            }
+        }
+        let s = route.s_m;
+        let mut k = 0;
+        while k < self.ego_n_granted {
+            let (z, exit) = self.ego_granted[k];
+            if exit < s {
+                self.held[z as usize] -= 1;
+                self.ego_n_granted -= 1;
+                self.ego_granted[k] = self.ego_granted[self.ego_n_granted];
+            } else {
+                k += 1;
+            }
+        }
+        if route.runs.is_empty() {
+            self.ego_request_step = u32::MAX;
+            return;
+        }
+        let p = self.cfg.idm;
+        let v = ego.speed_mps;
+        let hl = ego.half_length_m;
+        let horizon = v * v / (2.0 * p.comfort_decel_mps2) + p.min_gap_m + REQUEST_MARGIN_M;
+        let room = 2.0 * hl + p.min_gap_m + 1.0;
+        let want_start = self.want.len();
+        self.ego_want_base = want_start;
+        self.ego_want_exit.clear();
+        let mut group: Option<(f64, f64)> = None; // (entry, exit) route distances from the ego
+        'runs: for r in route.runs {
+            if r.d0_m + (r.s1_m - r.s0_m) < s {
+                continue;
+            }
+            // Route distance (from the ego) of lane position 0 of this run.
+            let base = r.d0_m - r.s0_m - s;
+            if base + r.s0_m > horizon + room && group.is_none() {
+                break;
+            }
+            for &z in zones.zones_on(r.lane) {
+                let zone = zones.zone(z);
+                if zone.s1_m < r.s0_m || zone.s0_m > r.s1_m {
+                    continue;
+                }
+                let (e, x) = (base + zone.s0_m, base + zone.s1_m);
+                let granted = self.ego_granted[..self.ego_n_granted].iter().any(|&(g, _)| g == z);
+                if x < 0.0 || granted || self.want[want_start..].contains(&z) {
+                    continue;
+                }
+                match group {
+                    None => {
+                        if e > horizon {
+                            break 'runs;
+                        }
+                        group = Some((e, x));
+                    }
+                    Some((ge, gx)) => {
+                        if e > gx + room {
+                            break 'runs;
+                        }
+                        group = Some((ge, gx.max(x)));
+                    }
+                }
+                self.want.push(z);
+                self.ego_want_exit.push(s + x);
+            }
+        }
+        let Some((entry, exit)) = group else {
+            self.ego_request_step = u32::MAX;
+            return;
+        };
+        self.ego_wait_d = Some(s + entry);
+        let stopping_for_light = route.light.is_some_and(|(state, d)| {
+            d > -0.5
+                && d < exit
+                && match state {
+                    LightState::Red => true,
+                    LightState::Yellow => v * v / (2.0 * self.cfg.yellow_decel_mps2) < d,
+                    LightState::Green => false,
+                }
+        });
+        let ahead = self.nearest_on_route(route.runs, s, hl);
+        let leader_before = ahead.is_some_and(|(gap, _)| gap + hl + self.half_length_m < entry);
+        let no_room = ahead.is_some_and(|(gap, vl)| {
+            let rear = gap + hl;
+            vl < 1.0 && rear >= entry && rear < exit + hl + p.min_gap_m
+        });
+        if !stopping_for_light && !leader_before && !no_room {
+            if self.ego_request_step == u32::MAX {
+                self.ego_request_step = self.step;
+            }
+            self.requests.push((self.ego_request_step, EGO, want_start as u32, self.want.len() as u32));
+        }
+    }
+
     fn release_all(&mut self, i: usize) {
         let n = &mut self.npcs[i];
         for &z in &n.granted[..n.n_granted] {
@@ -615,7 +999,7 @@ impl Traffic {
     }
 
     fn write_bodies(&mut self) {
-        self.bodies.clear();
+        self.bodies.truncate(self.n_parked);
         for n in self.npcs.iter().filter(|n| n.active) {
             self.bodies.push(AgentBody {
                 kind: AgentKind::Vehicle,
@@ -675,6 +1059,12 @@ impl Traffic {
         }
         self.occ.sort_unstable_by_key(|o| (o.key, o.agent));
 
+        let ego_corners = Obb::new(ego.center, ego.yaw_rad, ego.half_length_m, ego.half_width_m).corners();
+        // The ego's speed, as a leader seen by its corners (its direction
+        // relative to each NPC is not worth working out: a protruding ego
+        // is nearly always slow).
+        let ego_along_max = ego.speed_mps.max(0.0);
+
         // Phase A: leaders, lights and zone requests from the state at the
         // start of the step (so the order of NPCs does not matter).
         self.requests.clear();
@@ -682,6 +1072,12 @@ impl Traffic {
         for i in 0..self.npcs.len() {
             let n = &self.npcs[i];
             if !n.active {
+                continue;
+            }
+            if n.stall_s > 0.0 {
+                // Standing still: it needs no leader, light or zone.
+                self.plans[i] = Plan::default();
+                self.npcs[i].request_step = u32::MAX;
                 continue;
             }
             let mut plan = Plan::default();
@@ -708,6 +1104,25 @@ impl Traffic {
                 }
             }
             plan.leader = best.map(|(d, v)| (d - hl - best_hl, v));
+            // The ego's body where it reaches over the NPC's path with its
+            // centre elsewhere (angled out of a turn, or over the lane line):
+            // its corners, projected onto the NPC's next two lanes.
+            if (ego.center - n.pos).norm_squared() < EGO_BODY_CHECK_M * EGO_BODY_CHECK_M {
+                for k in 0..n.path_len.min(2) {
+                    let base = n.path_start[k] - n.s;
+                    let lane = map.lane(n.path[k]);
+                    for c in &ego_corners {
+                        let pr = lane.centerline.project(c);
+                        if pr.s <= 0.0 || pr.s >= lane.length() || pr.t.abs() > self.half_width_m + EGO_BODY_MARGIN_M {
+                            continue;
+                        }
+                        let d = base + pr.s;
+                        if d > 0.0 && plan.leader.is_none_or(|(g, _)| d - hl < g) {
+                            plan.leader = Some((d - hl, ego_along_max));
+                        }
+                    }
+                }
+            }
 
             // Lights: the first stop line ahead on the path.
             let mut light_pos = f64::INFINITY;
@@ -791,6 +1206,7 @@ impl Traffic {
             }
             self.plans[i] = plan;
         }
+        self.ego_request(map, zones, ego, route);
 
         // Phase B: grant in order of first request, all or nothing; a
         // refused request claims its zones so that later ones cannot
@@ -799,9 +1215,10 @@ impl Traffic {
         let stamp = self.step;
         for r in 0..self.requests.len() {
             let (_, i, a, b) = self.requests[r];
-            let (i, a, b) = (i as usize, a as usize, b as usize);
-            let npc = &self.npcs[i];
-            let mut ok = b - a + npc.n_granted <= MAX_GRANTS;
+            let (a, b) = (a as usize, b as usize);
+            let is_ego = i == EGO;
+            let n_granted = if is_ego { self.ego_n_granted } else { self.npcs[i as usize].n_granted };
+            let mut ok = b - a + n_granted <= MAX_GRANTS;
             if !ok {
                 self.stats.oversized_groups += 1;
             }
@@ -810,14 +1227,25 @@ impl Traffic {
                     break;
                 }
                 for &c in zones.conflicts(z) {
-                    let own = npc.holds(c) as u16;
+                    let own = if is_ego { self.ego_holds(c) } else { self.npcs[i as usize].holds(c) as u16 };
                     if self.held[c as usize] > own || (self.claimed[c as usize] == stamp && !self.want[a..b].contains(&c)) {
                         ok = false;
                         break 'check;
                     }
                 }
             }
-            if ok {
+            if ok && is_ego {
+                let base = self.ego_want_base;
+                for k in a..b {
+                    let z = self.want[k];
+                    self.held[z as usize] += 1;
+                    self.ego_granted[self.ego_n_granted] = (z, self.ego_want_exit[k - base]);
+                    self.ego_n_granted += 1;
+                }
+                self.ego_request_step = u32::MAX;
+                self.ego_wait_d = None;
+            } else if ok {
+                let i = i as usize;
                 let n = &mut self.npcs[i];
                 for &z in &self.want[a..b] {
                     self.held[z as usize] += 1;
@@ -837,6 +1265,14 @@ impl Traffic {
         // and moving along the path.
         for i in 0..self.npcs.len() {
             if !self.npcs[i].active {
+                continue;
+            }
+            if self.npcs[i].stall_s > 0.0 {
+                // Its stopped time does not count: the stuck respawn is
+                // for gridlocks, not for a stall.
+                let n = &mut self.npcs[i];
+                n.stall_s -= dt_s;
+                n.v = 0.0;
                 continue;
             }
             let plan = self.plans[i];

@@ -11,11 +11,15 @@ fn far_ego() -> EgoState<'static> {
     EgoState { center: Vec2::new(1e5, 1e5), yaw_rad: 0.0, half_length_m: HL, half_width_m: HW, speed_mps: 0.0, hits: &[] }
 }
 
-const NO_ROUTE: EgoRoute<'static> = EgoRoute { route: None, s_m: 0.0 };
+const NO_ROUTE: EgoRoute<'static> = EgoRoute::NONE;
+
+fn no_scene() -> crate::scene::Scene {
+    crate::scene::Scene::new(Vec::new()).unwrap()
+}
 
 fn traffic(map: &Map, n: usize, seed: u64, cfg: TrafficConfig) -> Traffic {
     let mut t = Traffic::new(cfg, HL, HW).unwrap();
-    let tables = Arc::new(TrafficTables::build(map, HL, HW));
+    let tables = Arc::new(TrafficTables::build(map, &no_scene(), HL, HW));
     t.reset(map, Some(tables), n, seed, &far_ego(), &NO_ROUTE);
     t
 }
@@ -172,4 +176,183 @@ fn route_runs_map_lane_positions_to_route_distance() {
         let r = runs.iter().find(|r| r.lane == w.lane && w.s_lane_m >= r.s0_m && w.s_lane_m <= r.s1_m).unwrap();
         assert!((r.d0_m + (w.s_lane_m - r.s0_m) - w.distance_m).abs() < 0.05, "{} vs {}", r.d0_m + (w.s_lane_m - r.s0_m), w.distance_m);
     }
+}
+
+/// A straight road (no sidewalks) with a 2.5 m parking lane along the
+/// eastbound lane's kerb and a 1.0 m shoulder (too narrow for a body)
+/// along the westbound one.
+fn road_with_kerb(len: f64) -> Map {
+    use crate::map::LaneSpec;
+    let o = NetOpts { lights: false, sidewalks: false, ..Default::default() };
+    let mut spec = test_maps::network("kerb", &[Vec2::new(0.0, 0.0), Vec2::new(len, 0.0)], &[(0, 1)], &o);
+    let probe = Map::build(spec.clone()).unwrap();
+    let east = probe.lane(eastbound(&probe));
+    let (p0, w) = (east.centerline.point_at(0.0), east.width_at(0.0));
+    let y_east = p0.y;
+    let line = |y: f64| test_maps::subdivide(Vec2::new(0.0, y), Vec2::new(len, y), 5.0);
+    // Right of an eastbound lane is -y; the westbound lane lies at -y_east.
+    spec.lanes.push(LaneSpec::plain(900, -9, LaneType::Parking, line(y_east - 0.5 * w - 1.25), 2.5, 13.9));
+    spec.lanes.push(LaneSpec::plain(901, 9, LaneType::Shoulder, line(-y_east + 0.5 * w + 0.5), 1.0, 13.9));
+    Map::build(spec).unwrap()
+}
+
+#[test]
+fn parked_vehicles_stand_wholly_off_the_driving_surface() {
+    let map = road_with_kerb(300.0);
+    let t = parking::ParkingTable::build(&map, &no_scene(), HL, HW);
+    // Only the parking lane holds a body: about its length less the ends.
+    assert!((0.28..0.3).contains(&t.kerb_km), "kerb {} km", t.kerb_km);
+    let cfg = TrafficConfig { parked_per_km: 20.0, ..Default::default() };
+    let mut tr = Traffic::new(cfg, HL, HW).unwrap();
+    let tables = Arc::new(TrafficTables::build(&map, &no_scene(), HL, HW));
+    tr.reset(&map, Some(tables.clone()), 0, 7, &far_ego(), &NO_ROUTE);
+    let parked = tr.parked_bodies().to_vec();
+    assert_eq!(parked.len(), 6, "round(20 per km x {} km)", t.kerb_km);
+    assert_eq!(tr.bodies().len(), 6);
+    assert!(tr.moving_bodies().is_empty());
+    for (i, b) in parked.iter().enumerate() {
+        assert_eq!(b.speed_mps, 0.0);
+        for c in b.obb().corners() {
+            assert_ne!(map.surface_at(&c), crate::map::Surface::Driving, "corner {c:?} of parked {i}");
+        }
+        for o in &parked[i + 1..] {
+            assert!(!b.obb().overlaps(&o.obb()));
+        }
+    }
+    // Stepping moves nothing; the same seed places the same cars, another
+    // seed others.
+    tr.step(&map, 0.05, 0.05, &[], &far_ego(), &NO_ROUTE);
+    assert_eq!(tr.parked_bodies(), &parked[..]);
+    let mut again = Traffic::new(cfg, HL, HW).unwrap();
+    again.reset(&map, Some(tables.clone()), 0, 7, &far_ego(), &NO_ROUTE);
+    assert_eq!(again.parked_bodies(), &parked[..]);
+    again.reset(&map, Some(tables.clone()), 0, 8, &far_ego(), &NO_ROUTE);
+    assert_ne!(again.parked_bodies(), &parked[..]);
+    // No spot within spawn_clearance_m of the ego's start.
+    let start = parked[0].center;
+    let ego = EgoState { center: start, ..far_ego() };
+    for seed in 0..20 {
+        again.reset(&map, Some(tables.clone()), 0, seed, &ego, &NO_ROUTE);
+        assert!(again.parked_bodies().iter().all(|b| (b.center - start).norm() >= cfg.spawn_clearance_m));
+    }
+    // A map without kerb lanes has no kerb space.
+    let plain = Map::build(test_maps::straight_road(300.0, 1)).unwrap();
+    assert_eq!(parking::ParkingTable::build(&plain, &no_scene(), HL, HW).kerb_km, 0.0);
+}
+
+#[test]
+fn parked_spots_avoid_obstacles() {
+    use crate::scene::{Obstacle, ObstacleClass, ObstacleShape};
+    let map = road_with_kerb(300.0);
+    let free = parking::ParkingTable::build(&map, &no_scene(), HL, HW);
+    let lane = map.lanes().iter().find(|l| l.kind == LaneType::Parking).unwrap();
+    let p = lane.centerline.point_at(150.0);
+    let pole = |h: f64| Obstacle { class: ObstacleClass::Pole, height_m: h, shape: ObstacleShape::Circle { center: [p.x, p.y], radius_m: 0.2 } };
+    let scene = crate::scene::Scene::new(vec![pole(3.0)]).unwrap();
+    let t = parking::ParkingTable::build(&map, &scene, HL, HW);
+    // The kerb (the union of the bodies that fit) loses about the pole's
+    // diameter; the centre positions lose a body length more (below).
+    let lost_m = 1000.0 * (free.kerb_km - t.kerb_km);
+    assert!((0.4..2.0).contains(&lost_m), "lost {lost_m} m");
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for _ in 0..500 {
+        let (l, s) = t.sample(&mut rng).unwrap();
+        assert!((map.lane(l).centerline.point_at(s) - p).norm() > HL, "a spot over the pole at s = {s}");
+    }
+    // Lower than PARK_OBSTACLE_MIN_HEIGHT_M (a curb): no loss.
+    let low = crate::scene::Scene::new(vec![pole(0.15)]).unwrap();
+    assert_eq!(parking::ParkingTable::build(&map, &low, HL, HW).kerb_km, free.kerb_km);
+}
+
+/// A sampled episode of 150-300 m on `map`, and its route's runs.
+fn long_episode(map: &Map) -> (crate::episode::EpisodeSpec, Vec<RouteRun>) {
+    let ep = crate::episode::EpisodeSampler::new(map, Default::default()).unwrap().sample(1, 150.0, 300.0).unwrap();
+    let mut runs = Vec::new();
+    route_runs(&ep.route, &mut runs);
+    (ep, runs)
+}
+
+#[test]
+fn a_stalled_vehicle_stands_its_time_on_the_route_then_drives_on() {
+    let map = Map::build(test_maps::straight_road(600.0, 1)).unwrap();
+    let (ep, runs) = long_episode(&map);
+    let route = &ep.route;
+    let lane = ep.start_lane;
+    // Shorter than the stall: the stuck respawn must not take it away.
+    let cfg = TrafficConfig {
+        stalled_probability: 1.0,
+        stalled_duration_s: [20.0, 20.0],
+        stuck_respawn_s: 5.0,
+        ..Default::default()
+    };
+    let mut t = Traffic::new(cfg, HL, HW).unwrap();
+    let tables = Arc::new(TrafficTables::build(&map, &no_scene(), HL, HW));
+    let ego = EgoState { center: Vec2::new(ep.start.x, ep.start.y), yaw_rad: ep.start.yaw_rad, ..far_ego() };
+    let s_ego = map.lane(lane).frame(&ego.center).s;
+    let on = EgoRoute { route: Some(route), s_m: 0.0, runs: &runs, light: None };
+    t.reset(&map, Some(tables), 0, 3, &ego, &on);
+    assert_eq!(t.n_vehicles(), 1);
+    assert_eq!((t.stats().stalls, t.stats().failed_stalls), (1, 0));
+    let (l, s0) = t.lane_position(0);
+    assert_eq!(l, lane, "on the ego's route");
+    let ahead = s0 - s_ego;
+    assert!((cfg.stalled_ahead_m[0]..=cfg.stalled_ahead_m[1]).contains(&ahead), "{ahead} m ahead");
+    // The ego, stopped at its start, sees it ahead; the NPC stands for 20 s.
+    let (gap, v) = t.nearest_on_route(&runs, 0.0, HL).unwrap();
+    assert!((gap - (ahead - 2.0 * HL)).abs() < 0.1 && v == 0.0, "gap {gap}");
+    let mut moved_at = None;
+    for k in 1..=800 {
+        t.step(&map, 0.05, 0.05 * k as f64, &[], &ego, &on);
+        if moved_at.is_none() && t.lane_position(0).1 > s0 + 1e-9 {
+            moved_at = Some(0.05 * k as f64);
+        }
+    }
+    assert_eq!(t.stats().stuck_respawns, 0);
+    let moved_at = moved_at.expect("it drove on");
+    assert!((19.9..20.2).contains(&moved_at), "moved at {moved_at} s");
+    assert!(t.bodies()[0].speed_mps > 3.0, "driving");
+
+    // Probability 0 draws nothing: the NPCs are those of the plain traffic.
+    let plain = |c: TrafficConfig| {
+        let mut t = Traffic::new(c, HL, HW).unwrap();
+        let tables = Arc::new(TrafficTables::build(&map, &no_scene(), HL, HW));
+        t.reset(&map, Some(tables), 4, 9, &ego, &on);
+        t.bodies().to_vec()
+    };
+    assert_eq!(plain(TrafficConfig::default()), plain(TrafficConfig { stalled_probability: 0.0, ..cfg }));
+}
+
+#[test]
+fn npcs_queue_behind_a_stalled_vehicle() {
+    let map = Map::build(test_maps::straight_road(600.0, 1)).unwrap();
+    let lane = eastbound(&map);
+    let cfg = TrafficConfig { stalled_duration_s: [30.0, 30.0], ..Default::default() };
+    let mut t = traffic(&map, 2, 1, cfg);
+    t.place(&map, 0, lane, 200.0, 0.0);
+    t.npcs[0].stall_s = 30.0;
+    t.place(&map, 1, lane, 100.0, 10.0);
+    for k in 0..400 {
+        t.step(&map, 0.05, 0.05 * k as f64, &[], &far_ego(), &NO_ROUTE);
+    }
+    let gap = t.lane_position(0).1 - t.lane_position(1).1 - 2.0 * HL;
+    assert_eq!(t.lane_position(0).1, 200.0, "the stalled one stands");
+    assert!((1.9..2.6).contains(&gap) && t.bodies()[1].speed_mps < 0.05, "queued at s0: gap {gap}");
+}
+
+#[test]
+fn new_traffic_keys_are_checked() {
+    for (json, field) in [
+        (r#"{"parked_per_km": -1}"#, "traffic.parked_per_km"),
+        (r#"{"parked_per_km": 1e9}"#, "traffic.parked_per_km"),
+        (r#"{"stalled_probability": 1.5}"#, "traffic.stalled_probability"),
+        (r#"{"stalled_duration_s": [30, 10]}"#, "traffic.stalled_duration_s"),
+        (r#"{"stalled_ahead_m": [-1, 10]}"#, "traffic.stalled_ahead_m"),
+    ] {
+        let e = crate::config::EnvConfig::from_json(&format!(r#"{{"traffic": {json}}}"#)).unwrap_err().to_string();
+        assert!(e.contains(field), "{json}: {e}");
+    }
+    let e = crate::config::EnvConfig::from_json(r#"{"queue_gap_m": 0}"#).unwrap_err().to_string();
+    assert!(e.contains("queue_gap_m"), "{e}");
+    let c = crate::config::EnvConfig::from_json(r#"{"traffic": {"parked_per_km": 12, "stalled_probability": 0.5, "stalled_duration_s": [5, 6]}}"#).unwrap();
+    assert_eq!((c.traffic.parked_per_km, c.traffic.stalled_probability, c.traffic.stalled_duration_s), (12.0, 0.5, [5.0, 6.0]));
 }
