@@ -89,3 +89,50 @@ def test_metrics_split_collisions_by_kind() -> None:
     assert summarize([])["collisions_by_kind"] == {"static": 0, "vehicle": 0}
     with pytest.raises(ResultError, match="collision_kind"):
         summarize([result(**crash, collision_kind="pedestrian")])
+
+
+def test_env_classes_and_gym_ids_take_the_phase_2_keys(world: World) -> None:
+    import gymnasium as gym
+
+    from coral.envs import CoralVecEnv
+
+    traffic = {"vehicles_per_km": 6.0, "parked_per_km": 20.0, "stalled_probability": 1.0,
+               "stalled_duration_s": [5.0, 8.0], "stalled_ahead_m": [40.0, 60.0]}
+    venv = CoralVecEnv(n_envs=2, world=world, config={"traffic": traffic}, seed=3)
+    venv.reset()
+    venv.step(np.zeros((2, 3), dtype=np.float32))
+    venv.close()
+    env = gym.make("coral/Grid-v1", config={"traffic": traffic, "queue_gap_m": 6.0})
+    env.reset(seed=1)
+    env.step(np.zeros(3, dtype=np.float32))
+    env.close()
+    for key, value, field in [("stalled_probability", 2.0, r"traffic\.stalled_probability"),
+                              ("parked_per_km", -1.0, r"traffic\.parked_per_km"),
+                              ("stalled_duration_s", [9.0, 1.0], r"traffic\.stalled_duration_s")]:
+        with pytest.raises(ConfigError, match=field):
+            BatchEnv(world, 1, config=json.dumps({"traffic": {key: value}}))
+    with pytest.raises(coral.ParseError, match="stalled_probabilty"):
+        BatchEnv(world, 1, config=json.dumps({"traffic": {"stalled_probabilty": 0.5}}))
+
+
+def test_a_stalled_vehicle_is_an_agent_ahead_that_stands(world: World) -> None:
+    # The stalled vehicle alone (no other traffic), on every episode.
+    cfg = {"traffic": {"stalled_probability": 1.0, "stalled_duration_s": [30.0, 30.0]}}
+    b = BatchEnv(world, 2, config=json.dumps(cfg), seed=4, threads=1)
+    b.reset()
+    for i in range(2):
+        poses = b.agent_poses(i)
+        assert poses.shape == (1, 7) and poses[0, 5] == 0.0
+    b.step(np.zeros((2, 3), dtype=np.float32))
+    ahead = b.quantities()[:, QUANTITY["agent_ahead_distance"]]
+    assert np.all(ahead > 20.0), ahead
+
+
+def test_the_autopilot_check_in_traffic_drives_its_episodes(world: World) -> None:
+    from coral.evaluation.autopilot import drive, traffic_check_config
+
+    cfg = traffic_check_config()
+    assert cfg["traffic"] == {"vehicles_per_km": 10.0, "parked_per_km": 20.0, "stalled_probability": 0.3}
+    tally = drive(world, 8, n_envs=4, seed=0, config=cfg)
+    assert len(tally.episodes) == 8
+    assert sum(e["success"] for e in tally.episodes) >= 7

@@ -23,6 +23,19 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+#: The traffic the autopilot is checked in (``crates/coral-sim/tests/autopilot.rs``):
+#: 10 NPC vehicles per km of driving lane, 20 parked per km of kerb (where the
+#: map has kerb lanes: Town05, Town07), a stalled vehicle on the route in 30 %
+#: of episodes.
+TRAFFIC_CHECK: dict[str, float] = {"vehicles_per_km": 10.0, "parked_per_km": 20.0, "stalled_probability": 0.3}
+
+
+def traffic_check_config() -> dict[str, Any]:
+    """The Stage-4 evaluation config with :data:`TRAFFIC_CHECK` as its
+    ``traffic`` table: ``drive(world, n, config=traffic_check_config())``."""
+    return eval_config(extra={"traffic": dict(TRAFFIC_CHECK)})
+
+
 @dataclass
 class Tally:
     """Finished episode summaries, in the order they finished."""
