@@ -10,13 +10,13 @@ import os
 import signal
 import threading
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import pytest
 
 from coral._sim import ConfigError
 from coral.cli import main
-from coral.studies.collect import collect, report_inputs, status_text
+from coral.studies.collect import collect, report_inputs, status_text, wall_summary
 from coral.studies.driver import run_study
 from coral.studies.jobs import DONE_FILES, Job, expand, load_jobs, read_record
 from coral.studies.local import LocalPool
@@ -216,6 +216,19 @@ def test_failed_job_blocks_its_dependents_only(tmp_path: Path) -> None:
     r2 = FakeRunner()
     assert _run(tmp_path, r2)["done"] == 14 and len(r2.calls) == 3
     assert (read_record(st, "train-coral-compact-seed1") or {})["attempts"] == 2
+
+
+def test_wall_summary_sums_done_jobs_and_follows_the_longest_dependency_chain() -> None:
+    def row(name: str, status: str, wall: float | None, *deps: str) -> dict[str, Any]:
+        return {"name": name, "status": status, "wall_s": wall, "deps": list(deps)}
+
+    rows = [row("vae", "done", 10.0), row("train-cam", "done", 100.0, "vae"), row("train", "done", 50.0),
+            row("eval-cam", "pending", None, "train-cam"), row("eval", "done", 30.0, "train"),
+            row("failed", "failed", 500.0)]
+    total, n, chain, names = wall_summary(rows)
+    assert (total, n) == (190.0, 4), "a failed or pending job's wall is not the study's"
+    assert (chain, names) == (110.0, ["vae", "train-cam"])
+    assert wall_summary([]) == (0.0, 0, 0.0, [])
 
 
 def test_ctrl_c_puts_running_jobs_back_to_pending(tmp_path: Path) -> None:

@@ -996,7 +996,7 @@ mod tests {
     #[test]
     fn a_looped_list_replays_each_block() {
         let (mut b, eps) = list_batch(2, 5, true);
-        let mut seen = vec![Vec::new(), Vec::new()];
+        let mut seen = [Vec::new(), Vec::new()];
         for _ in 0..8 {
             for (i, s) in seen.iter_mut().enumerate() {
                 s.push(b.list_index(i).unwrap());

@@ -20,7 +20,8 @@ from coral.studies.jobs import JOB_FILE, JOBS_DIR, STATUSES, STUDY_FILE, Job, is
 
 def job_rows(study_dir: Path) -> list[dict[str, Any]]:
     """One row per job: name, status, attempts, wall seconds (job.json; a job
-    never started is pending, one whose outputs are complete done)."""
+    never started is pending, one whose outputs are complete done), and the
+    jobs it depends on."""
     _, jobs = load_jobs(study_dir)
     rows = []
     for j in jobs:
@@ -29,8 +30,26 @@ def job_rows(study_dir: Path) -> list[dict[str, Any]]:
         if st != "done" and is_complete(study_dir, j):
             st = "done"
         rows.append({"name": j.name, "status": st, "attempts": int(rec.get("attempts", 0)),
-                     "wall_s": rec.get("wall_s")})
+                     "wall_s": rec.get("wall_s"), "deps": list(j.deps)})
     return rows
+
+
+def wall_summary(rows: list[dict[str, Any]]) -> tuple[float, int, float, list[str]]:
+    """The done jobs' wall seconds summed (what one worker would need), how
+    many jobs that is, and the longest chain of dependencies by those walls
+    with its jobs (what a cluster with a worker per job would need: the jobs
+    off the chain run beside it). Jobs without a done wall count 0."""
+    wall = {r["name"]: float(r["wall_s"]) if r["status"] == "done" and r["wall_s"] is not None else 0.0
+            for r in rows}
+    deps = {r["name"]: r["deps"] for r in rows}
+    best: dict[str, tuple[float, list[str]]] = {}
+    for r in rows:  # the study's order lists every job after its dependencies
+        before = max((best[d] for d in deps[r["name"]] if d in best), default=(0.0, []), key=lambda b: b[0])
+        w = wall[r["name"]]
+        best[r["name"]] = (before[0] + w, [*before[1], r["name"]] if w > 0 else before[1])
+    path = max(best.values(), default=(0.0, []), key=lambda b: b[0])
+    done = [w for w in wall.values() if w > 0]
+    return sum(done), len(done), path[0], path[1]
 
 
 def status_text(study_dir: Path) -> str:
@@ -44,6 +63,10 @@ def status_text(study_dir: Path) -> str:
     counts = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
     lines.append("")
     lines.append(f"{len(rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+    total, n, chain, names = wall_summary(rows)
+    if n:
+        lines.append(f"wall of the {n} done jobs: {total / 3600:.2f} h summed (one worker); the longest chain of "
+                     f"dependencies {chain / 3600:.2f} h ({' -> '.join(names)}): a worker per job needs about that")
     return "\n".join(lines)
 
 
@@ -168,4 +191,4 @@ def collect(study_dir: Path, into: Path) -> list[Path]:
     return copied
 
 
-__all__ = ["JOBS_DIR", "collect", "job_rows", "report_inputs", "status_text", "study_report"]
+__all__ = ["JOBS_DIR", "collect", "job_rows", "report_inputs", "status_text", "study_report", "wall_summary"]

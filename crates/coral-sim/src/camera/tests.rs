@@ -550,6 +550,10 @@ fn traffic_trace(threads: usize) -> Vec<u8> {
     let world = Arc::new(World::town("compact", 0).unwrap());
     let mut cfg = EnvConfig::default();
     cfg.traffic.vehicles_per_km = 30.0;
+    // Short routes, so that episodes end (at their goals: the autopilot
+    // waits for the traffic) within the trace and terminal frames are drawn.
+    cfg.stage.d_min_m = 20.0;
+    cfg.stage.d_max_m = 40.0;
     cfg.camera = CameraConfig { enabled: true, width_px: 64, height_px: 32, ..Default::default() };
     let n = 4;
     let mut b = BatchEnv::new(world.clone(), cfg.clone(), n, threads, EpisodeSource::Sampled { base_seed: 2 }).unwrap();

@@ -593,7 +593,7 @@ fn the_stop_line_option_shows_the_distance_to_the_line_where_the_paper_value_rea
     let (mut inside_trigger, mut checked) = (0, 0);
     for _ in 0..400 {
         let d = r.q(Q::StopLineDistance) as f64;
-        if d >= 0.0 && d < 50.0 {
+        if (0.0..50.0).contains(&d) {
             assert!((r.obs[off::STOP_LINE] as f64 - d / 50.0).abs() < 1e-4, "stop line value at {d} m");
             checked += 1;
             if r.obs[off::LIGHT_DIST] == 0.0 && d > 0.5 {
@@ -631,8 +631,7 @@ fn a_waypoint_lookahead_keeps_the_angle_small_while_the_next_waypoint_swings() {
         let ep = episode(&w, Vec2::new(20.0, -1.25), Vec2::new(150.0, -1.25), 0.0, 0.0, vec![]);
         let mut ep2 = ep.clone();
         ep2.start.y -= 0.5; // start beside the route, parallel to it
-        let mut cfg = EnvConfig::default();
-        cfg.waypoint_lookahead_m = lookahead;
+        let cfg = EnvConfig { waypoint_lookahead_m: lookahead, ..EnvConfig::default() };
         let mut r = Run::new(&w, cfg, ep2);
         let mut worst: f64 = 0.0;
         for _ in 0..60 {
@@ -654,6 +653,7 @@ fn a_waypoint_lookahead_outside_its_range_is_refused_by_name() {
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("waypoint_lookahead_m"), "{err}");
     }
+}
 
 /// The autopilot behind a vehicle stalled 40 s on its route, in evaluation
 /// mode with a 200-step (10 s) stuck criterion; `queue_gap_m` as given.

@@ -14,6 +14,23 @@ pub fn allocations() -> usize {
     ALLOCS.load(Ordering::Relaxed)
 }
 
+/// The fewest allocations any of `runs` calls of `f` made. The counter is
+/// process-wide, and the test harness's own thread now and then allocates
+/// while a test runs (seen on a loaded machine: 4 in one window of 1000
+/// scans, none in the next); code under test that allocates per call does
+/// so in every run.
+#[allow(dead_code)] // each test binary compiles this module; the per-step ones do not call it
+pub fn fewest_allocations(runs: usize, mut f: impl FnMut()) -> usize {
+    (0..runs)
+        .map(|_| {
+            let before = allocations();
+            f();
+            allocations() - before
+        })
+        .min()
+        .expect("at least one run")
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         ALLOCS.fetch_add(1, Ordering::Relaxed);
