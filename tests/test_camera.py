@@ -22,7 +22,23 @@ SHORT = {"stage": {"d_min_m": 10.0, "d_max_m": 20.0, "tolerances": {}, "off_rout
 def test_class_names_in_id_order() -> None:
     assert coral.CAMERA_CLASSES == tuple(coral.camera_classes())
     assert coral.CAMERA_CLASSES[:3] == ("sky", "road", "lane_marking")
-    assert coral.CAMERA_CLASSES[-1] == "vehicle" and len(coral.CAMERA_CLASSES) == 11
+    # "pedestrian" was added last, so the ids before it kept their values.
+    assert coral.CAMERA_CLASSES[-2:] == ("vehicle", "pedestrian") and len(coral.CAMERA_CLASSES) == 12
+    assert coral.CAMERA_CLASSES.index("vehicle") == 10
+
+
+def test_a_vae_from_before_the_pedestrian_class_encodes_frames_without_one_and_names_it_otherwise() -> None:
+    pytest.importorskip("torch")
+    from coral.systems.camera import VaeEncoder
+    from coral.vae import ConvVae
+
+    old = ConvVae(coral.CAMERA_CLASSES[:11], 8, 80, 160)  # its 11 input channels
+    enc = VaeEncoder(old)
+    frames = np.full((2, 80, 160), coral.CAMERA_CLASSES.index("road"), dtype=np.uint8)
+    assert enc(frames).shape == (2, 8)
+    frames[1, 40, 80] = coral.CAMERA_CLASSES.index("pedestrian")
+    with pytest.raises(coral.InputError, match="'pedestrian' \\(id 11\\).*pedestrians_per_km"):
+        enc(frames)
 
 
 def test_frames_have_the_configured_shape_and_dtype(world: World) -> None:

@@ -54,7 +54,7 @@ def test_traffic_quantities_and_collision_kinds_are_named() -> None:
     for q in ("collision_kind", "agent_ahead_distance", "agent_closing_speed", "time_to_collision"):
         assert q in QUANTITY
     assert names[-1] == "episode_step"
-    assert COLLISION_KINDS == {1: "static", 2: "vehicle"}
+    assert COLLISION_KINDS == {1: "static", 2: "vehicle", 3: "pedestrian"}
 
 
 def test_summaries_carry_the_collision_kind(world: World) -> None:
@@ -68,7 +68,7 @@ def test_summaries_carry_the_collision_kind(world: World) -> None:
             if s is not None:
                 assert (s["collision_kind"] is not None) == s["collision"]
                 kinds.append(s["collision_kind"])
-    assert kinds and set(kinds) <= {None, "static", "vehicle"}
+    assert kinds and set(kinds) <= {None, "static", "vehicle", "pedestrian"}
 
 
 def result(**kw: Any) -> dict[str, Any]:
@@ -85,11 +85,12 @@ def test_metrics_split_collisions_by_kind() -> None:
                    result(**crash, collision_kind="vehicle"), result(**crash)])
     assert m["collisions"] == 4
     # A collision without a kind (written before traffic) was static.
-    assert m["collisions_by_kind"] == {"static": 2, "vehicle": 2}
+    assert m["collisions_by_kind"] == {"static": 2, "vehicle": 2, "pedestrian": 0}
     assert m["collision_vehicle_pct"] == 40.0 and m["collision_static_pct"] == 40.0
-    assert summarize([])["collisions_by_kind"] == {"static": 0, "vehicle": 0}
+    assert summarize([])["collisions_by_kind"] == {"static": 0, "vehicle": 0, "pedestrian": 0}
+    assert summarize([result(**crash, collision_kind="pedestrian")])["collisions_by_kind"]["pedestrian"] == 1
     with pytest.raises(ResultError, match="collision_kind"):
-        summarize([result(**crash, collision_kind="pedestrian")])
+        summarize([result(**crash, collision_kind="cyclist")])
 
 
 # -- evaluation, rendering and the env classes with traffic ---------------------------
@@ -123,11 +124,11 @@ def test_cli_eval_with_traffic(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert main([*args, "--traffic", "vehicles_per_km=25", "--traffic", "idm.time_headway_s=1.2",
                  "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "Coll (static/vehicle)" in printed and '"vehicles_per_km": 25' in printed
+    assert "Coll (static/vehicle/pedestrian)" in printed and '"vehicles_per_km": 25' in printed
     settings = json.loads((out / "eval.json").read_text())
     assert settings["config"]["traffic"] == {"vehicles_per_km": 25, "idm": {"time_headway_s": 1.2}}
     metrics = json.loads((out / "summary.json").read_text())["maps"][0]["metrics"]
-    assert set(metrics["collisions_by_kind"]) == {"static", "vehicle"}
+    assert set(metrics["collisions_by_kind"]) == {"static", "vehicle", "pedestrian"}
     row = next(r for r in (out / "summary.csv").read_text().splitlines()[1:])
     header = (out / "summary.csv").read_text().splitlines()[0].split(",")
     assert "collisions_vehicle" in header and "collisions_static" in header
@@ -231,7 +232,27 @@ def test_the_autopilot_check_in_traffic_drives_its_episodes(world: World) -> Non
     from coral.evaluation.autopilot import drive, traffic_check_config
 
     cfg = traffic_check_config()
-    assert cfg["traffic"] == {"vehicles_per_km": 10.0, "parked_per_km": 20.0, "stalled_probability": 0.3}
+    assert cfg["traffic"] == {"vehicles_per_km": 10.0, "parked_per_km": 20.0, "stalled_probability": 0.3,
+                              "pedestrians_per_km": 10.0, "jaywalk_per_min": 0.1}
     tally = drive(world, 8, n_envs=4, seed=0, config=cfg)
     assert len(tally.episodes) == 8
     assert sum(e["success"] for e in tally.episodes) >= 7
+
+
+def test_pedestrians_are_circles_in_agent_poses_and_replay(world: World) -> None:
+    cfg = traffic_config(8.0, pedestrians_per_km=15.0, jaywalk_per_min=1.0)
+    b = BatchEnv(world, 2, config=cfg, seed=3, threads=1)
+    b.reset()
+    for _ in range(200):
+        b.step(np.zeros((2, 3), dtype=np.float32))
+    rows = b.agent_poses(0)
+    peds = rows[rows[:, 6] == 2]
+    assert len(peds) >= 5 and np.all(peds[:, 3] == 0.6) and np.all(peds[:, 4] == 0.6)
+    assert np.all((peds[:, 5] >= 1.0) & (peds[:, 5] <= 1.6))
+    again = BatchEnv(world, 2, config=cfg, seed=3, threads=2)
+    again.reset()
+    for _ in range(200):
+        again.step(np.zeros((2, 3), dtype=np.float32))
+    assert np.array_equal(again.agent_poses(0), rows)
+    with pytest.raises(ConfigError, match="traffic.jaywalk_per_min"):
+        BatchEnv(world, 1, config=traffic_config(1.0, jaywalk_per_min=-1.0))

@@ -164,7 +164,7 @@ def test_one_hot_round_trip() -> None:
     assert x.shape == (3, K, 7, 9) and x.dtype == torch.float32
     assert torch.equal(x.sum(dim=1), torch.ones(3, 7, 9))
     assert torch.equal(x.argmax(dim=1).to(torch.uint8), ids)
-    with pytest.raises(InputError, match="class id 11 out of range for 11 classes"):
+    with pytest.raises(InputError, match=f"class id {K} out of range for {K} classes"):
         one_hot(torch.full((1, 2, 2), K, dtype=torch.uint8), K)
 
 
@@ -176,8 +176,8 @@ def test_frames_are_checked_before_use() -> None:
         encode(m, np.zeros((1, 80, 160), np.uint8))
     with pytest.raises(InputError, match="integer class ids"):
         encode(m, np.zeros((1, H, W), np.float32))
-    with pytest.raises(InputError, match="class ids 0..12; valid ids are 0..10"):
-        encode(m, np.full((1, H, W), 12, np.uint8) * (np.arange(W) % 2).astype(np.uint8))
+    with pytest.raises(InputError, match=f"class ids 0..{K + 1}; valid ids are 0..{K - 1}"):
+        encode(m, np.full((1, H, W), K + 1, np.uint8) * (np.arange(W) % 2).astype(np.uint8))
 
 
 # -- parameters -------------------------------------------------------------------

@@ -150,7 +150,8 @@ class BatchEnv:
         where `done()` is non-zero)."""
     def agent_poses(self, i: int) -> npt.NDArray[np.float64]:
         """(n_agents, 7) other road users of env i: x, y (m), yaw (rad),
-        length, width (m), speed (m/s), kind (1 = vehicle)."""
+        length, width (m), speed (m/s), kind (1 = vehicle, 2 = pedestrian: a
+        circle of diameter length = width, yaw its walking direction)."""
     def terminal_agent_poses(self, i: int) -> npt.NDArray[np.float64]:
         """`agent_poses` at the end of env i's last finished episode (valid
         where `done()` is non-zero)."""

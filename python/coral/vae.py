@@ -115,6 +115,7 @@ PALETTE: dict[str, tuple[int, int, int]] = {
     "pole": (153, 153, 153),
     "vegetation": (107, 142, 35),
     "vehicle": (0, 0, 142),
+    "pedestrian": (220, 20, 60),
 }
 
 #: Space between tiles of a picture grid, pixels (white).

@@ -199,7 +199,8 @@ fn copy_into<T: numpy::Element + Copy, D: numpy::ndarray::Dimension>(
 }
 
 /// Agent bodies as `agent_poses` rows: x, y, yaw, length, width, speed,
-/// kind code.
+/// kind code (1 vehicle, 2 pedestrian: a circle of diameter length =
+/// width, yaw its walking direction).
 fn agent_rows<'py>(py: Python<'py>, bodies: &[coral_sim::traffic::AgentBody]) -> Bound<'py, PyArray2<f64>> {
     let a = PyArray2::zeros(py, [bodies.len(), 7], false);
     {
@@ -208,6 +209,7 @@ fn agent_rows<'py>(py: Python<'py>, bodies: &[coral_sim::traffic::AgentBody]) ->
         for (k, b) in bodies.iter().enumerate() {
             let kind = match b.kind {
                 coral_sim::traffic::AgentKind::Vehicle => 1.0,
+                coral_sim::traffic::AgentKind::Pedestrian => 2.0,
             };
             s[7 * k..7 * k + 7].copy_from_slice(&[
                 b.center.x,

@@ -1,7 +1,7 @@
 //! Traffic cost: a batch step of N = 64 envs on the default town with 30
-//! NPC vehicles per env against the same batch without traffic, and one
-//! 64-bin LiDAR scan with the NPCs of a running env against the static scan
-//! from the same poses.
+//! NPC vehicles per env (and with 20 pedestrians besides) against the same
+//! batch without traffic, and one 64-bin LiDAR scan with the agents of a
+//! running env against the static scan from the same poses.
 
 mod common;
 
@@ -17,6 +17,7 @@ use common::{batch, timed_steps};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
 const VEHICLES: f64 = 30.0;
+const PEDESTRIANS: f64 = 20.0;
 
 fn traffic_cfg(w: &World) -> EnvConfig {
     let mut cfg = EnvConfig::default();
@@ -25,11 +26,21 @@ fn traffic_cfg(w: &World) -> EnvConfig {
     cfg
 }
 
+fn pedestrian_cfg(w: &World) -> EnvConfig {
+    let mut cfg = traffic_cfg(w);
+    let t = w.traffic_tables(0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m);
+    cfg.traffic.pedestrians_per_km = PEDESTRIANS / t.walk(&w.map).sidewalk_km;
+    cfg.traffic.jaywalk_per_min = 1.0;
+    cfg
+}
+
 fn bench_traffic(c: &mut Criterion) {
     let w = Arc::new(World::town(coral_sim::town::DEFAULT_PRESET, 0).expect("default town builds"));
     let n = 64;
     let mut g = c.benchmark_group("traffic_step");
-    for (name, cfg) in [("static", EnvConfig::default()), ("vehicles30", traffic_cfg(&w))] {
+    for (name, cfg) in
+        [("static", EnvConfig::default()), ("vehicles30", traffic_cfg(&w)), ("vehicles30_pedestrians20", pedestrian_cfg(&w))]
+    {
         let (mut b, mut acts) = batch(&w, cfg, n, 0);
         g.throughput(Throughput::Elements(n as u64));
         g.bench_with_input(BenchmarkId::new(name, n), &n, |bench, _| {
@@ -39,19 +50,19 @@ fn bench_traffic(c: &mut Criterion) {
     g.finish();
 
     // Poses and NPC bodies of 64 envs mid-episode.
-    let (b, _) = batch(&w, traffic_cfg(&w), n, 0);
+    let (b, _) = batch(&w, pedestrian_cfg(&w), n, 0);
     let snaps: Vec<(coral_sim::geom::Vec2, f64, Vec<AgentBody>)> = (0..n)
         .map(|i| {
             let st = b.env(i).vehicle().state();
             (st.position, st.yaw_rad, b.env(i).traffic().bodies().to_vec())
         })
         .collect();
-    assert!(snaps.iter().all(|s| s.2.len() == VEHICLES as usize));
+    assert!(snaps.iter().all(|s| s.2.len() == (VEHICLES + PEDESTRIANS) as usize));
     let mut lidar = Lidar::new(LidarConfig::default()).unwrap();
     let mut out = vec![0.0f32; 64];
     let mut g = c.benchmark_group("lidar_scan");
     for with_agents in [false, true] {
-        let name = if with_agents { "with_30_vehicles" } else { "static" };
+        let name = if with_agents { "with_30_vehicles_20_pedestrians" } else { "static" };
         g.bench_function(name, |bench| {
             bench.iter_custom(|iters| {
                 let t = Instant::now();

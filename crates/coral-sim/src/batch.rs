@@ -706,6 +706,9 @@ mod tests {
         // Half the episodes with a vehicle stalled on the route (the grid
         // has no kerb lanes, so no parked ones).
         c.traffic.stalled_probability = 0.5;
+        // Pedestrians on the sidewalks, at the crossings and mid-block.
+        c.traffic.pedestrians_per_km = 15.0;
+        c.traffic.jaywalk_per_min = 1.0;
         c
     }
 
@@ -744,6 +747,9 @@ mod tests {
         let c = trace_with(traffic_cfg(), 0, 5, 400);
         let q = crate::quantities::Q::AgentAheadDistance as usize;
         assert!(a.1.chunks(N_QUANTITIES).any(|r| r[q] >= 0.0), "NPCs were met on the routes");
+        let mut b1 = BatchEnv::new(grid_world(), traffic_cfg(), 1, 1, EpisodeSource::Sampled { base_seed: 5 }).unwrap();
+        b1.reset(None).unwrap();
+        assert!(b1.env(0).traffic().n_pedestrians() >= 10, "pedestrians in the trace");
         assert_eq!(a, b);
         assert_eq!(a, c);
         // And traffic changes what the ego sees.

@@ -60,7 +60,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geom::Vec2;
-use crate::scene::{Geom, Scene, Seen};
+use crate::scene::{Scene, Seen};
 use crate::traffic::AgentBody;
 use crate::{Result, SimError};
 
@@ -217,8 +217,8 @@ impl Lidar {
         self.scan_with_agents(scene, &[], position, yaw_rad, out)
     }
 
-    /// [`Lidar::scan`] with the bodies of dynamic agents (NPC vehicles as
-    /// oriented boxes) seen like obstacles: each is one more convex
+    /// [`Lidar::scan`] with the bodies of dynamic agents (vehicles as
+    /// oriented boxes, pedestrians as circles) seen like obstacles: each is one more convex
     /// candidate of the same exact sector minimum. Agents are few (tens), so
     /// they skip the BVH: a bounding-circle test against the range culls
     /// those out of reach.
@@ -277,7 +277,7 @@ impl Lidar {
             if (a.center - sensor).norm_squared() >= reach * reach {
                 continue;
             }
-            let g = Geom::Rect { c: a.center, u: a.dir, hl: a.half_length_m, hw: a.half_width_m };
+            let g = a.geom();
             if !self.add(g.seen_from(sensor), c, s) {
                 out.fill(0.0);
                 return Ok(());
@@ -760,6 +760,103 @@ mod tests {
             }
         }
         assert!(non_trivial > 300, "{non_trivial} bins saw something");
+    }
+
+    fn ped(x: f64, y: f64) -> AgentBody {
+        use crate::traffic::pedestrian::{PEDESTRIAN_HEIGHT_M, PEDESTRIAN_RADIUS_M};
+        AgentBody {
+            kind: crate::traffic::AgentKind::Pedestrian,
+            center: Vec2::new(x, y),
+            yaw_rad: 0.0,
+            dir: Vec2::x(),
+            half_length_m: PEDESTRIAN_RADIUS_M,
+            half_width_m: PEDESTRIAN_RADIUS_M,
+            height_m: PEDESTRIAN_HEIGHT_M,
+            speed_mps: 1.3,
+        }
+    }
+
+    fn as_scene_obstacle(a: &AgentBody) -> Obstacle {
+        if a.is_circle() {
+            Obstacle {
+                shape: ObstacleShape::Circle { center: [a.center.x, a.center.y], radius_m: a.half_length_m },
+                height_m: a.height_m,
+                class: ObstacleClass::Pole,
+            }
+        } else {
+            as_obstacle(a)
+        }
+    }
+
+    #[test]
+    fn pedestrian_between_two_ray_angles_is_seen() {
+        // 16 bins of 11.25 degrees: a 0.6 m pedestrian at 25 m spans 1.4
+        // degrees; placed mid-sector 6 it is between every boundary and
+        // centre ray, and its nearest point (24.7 m) is what the bin reads.
+        let n = 16;
+        let a = boundary_angle(n, 6.3);
+        let c = polar(25.0, a);
+        let p = ped(c.x, c.y);
+        let scene = Scene::new(vec![as_scene_obstacle(&p)]).unwrap();
+        for j in [6.0, 6.5, 7.0] {
+            let d = polar(1.0, boundary_angle(n, j));
+            assert_eq!(scene.cast_ray(Vec2::zeros(), d, R, 0.0), None, "ray {j} should miss");
+        }
+        let mut l = lidar(n);
+        let mut out = vec![0.0f32; n];
+        l.scan_with_agents(&Scene::empty(), &[p], Vec2::zeros(), 0.0, &mut out).unwrap();
+        assert_only(&out, &[(6, (24.7 / R) as f32 as f64)]);
+        // Its circle, not its square: seen 45 degrees off its walking
+        // direction, the square's corner would be 0.12 m nearer (9.58 m).
+        let c = polar(10.0, std::f64::consts::FRAC_PI_4);
+        let p = ped(c.x, c.y);
+        l.scan_with_agents(&Scene::empty(), &[p], Vec2::zeros(), 0.0, &mut out).unwrap();
+        let seen = out.iter().fold(1.0f32, |m, &v| m.min(v)) as f64 * R;
+        assert!((seen - 9.7).abs() < 1e-4, "nearest {seen} m");
+    }
+
+    #[test]
+    fn pedestrians_and_vehicles_scan_like_the_same_shapes_in_the_scene_and_below_dense_rays() {
+        // As above with pedestrians among the agents: circles as agents give
+        // exactly what the same circles as scene obstacles give, and agree
+        // with dense rays (which do hit 0.3 m circles at 20,000 rays per
+        // 180 degrees: 0.28 mm apart at 30 m).
+        let mut rng = TestRng::new(78);
+        let mut seen_ped = 0;
+        for seed in 1..6u64 {
+            let statics = random_scene(seed, 20, 35.0);
+            let mut agents: Vec<AgentBody> = (0..8)
+                .map(|_| npc(rng.range(-30.0, 30.0), rng.range(-30.0, 30.0), rng.range(-3.2, 3.2)))
+                .collect();
+            agents.extend((0..40).map(|_| ped(rng.range(-30.0, 30.0), rng.range(-30.0, 30.0))));
+            let mut merged = statics.clone();
+            merged.extend(agents.iter().map(as_scene_obstacle));
+            let (scene, both) = (Scene::new(statics.clone()).unwrap(), Scene::new(merged).unwrap());
+            let mut peds_only = statics;
+            peds_only.extend(agents.iter().filter(|a| !a.is_circle()).map(as_obstacle));
+            let no_peds = Scene::new(peds_only).unwrap();
+            let cfg = LidarConfig::default();
+            let mut l = Lidar::new(cfg).unwrap();
+            for _ in 0..6 {
+                let (pos, yaw) = loop {
+                    let p = Vec2::new(rng.range(-30.0, 30.0), rng.range(-30.0, 30.0));
+                    if both.distance_to(p, 0.5, cfg.min_height_m).is_none() {
+                        break (p, rng.range(-3.2, 3.2));
+                    }
+                };
+                let mut with_agents = vec![0.0f32; 64];
+                l.scan_with_agents(&scene, &agents, pos, yaw, &mut with_agents).unwrap();
+                assert_eq!(with_agents, scan(&mut l, &both, pos, yaw), "seed {seed} at {pos:?}");
+                let without = scan(&mut l, &no_peds, pos, yaw);
+                seen_ped += with_agents.iter().zip(&without).filter(|(a, b)| a < b).count();
+                let dense = dense_reference(&both, &cfg, pos, yaw, 20_000 / 64);
+                for (i, (&e, &d)) in with_agents.iter().zip(&dense).enumerate() {
+                    assert!((e as f64) <= d + 1e-6, "bin {i}: exact {e} > dense {d}");
+                    assert!(d - (e as f64) < 0.02, "bin {i}: exact {e} vs dense {d}");
+                }
+            }
+        }
+        assert!(seen_ped > 50, "pedestrians nearest in only {seen_ped} bins");
     }
 
     /// Dense-ray reference: `rays_per_bin` rays per sector including both

@@ -1,5 +1,6 @@
 //! An env step with traffic (30 NPC vehicles on the default town, a
-//! stalled one in most episodes, the LiDAR seeing them) must not allocate: a counting global allocator (this
+//! stalled one in most episodes, 20 pedestrians, the LiDAR seeing them)
+//! must not allocate: a counting global allocator (this
 //! test binary only) checks it over many steps. Resets, which sample an
 //! episode and place the NPCs, are not counted.
 
@@ -25,8 +26,13 @@ fn a_step_with_traffic_does_not_allocate() {
     // A stalled vehicle in most episodes (one more NPC), so that stalls and
     // the ego's zone reservation run too.
     cfg.traffic.stalled_probability = 0.8;
+    // 20 pedestrians, crossing at junctions and mid-block.
+    let walk_km = world.traffic_tables(0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m).walk(&world.map).sidewalk_km;
+    cfg.traffic.pedestrians_per_km = 20.0 / walk_km;
+    cfg.traffic.jaywalk_per_min = 1.0;
     let mut env = Env::new(world, cfg).unwrap();
     assert_eq!(env.vehicle_count(), 30);
+    assert_eq!(env.pedestrian_count(), 20);
     let mut obs = vec![0.0f32; env.obs_dim()];
     let mut q = vec![0.0f32; N_QUANTITIES];
     let mut seed = 0;
@@ -50,7 +56,7 @@ fn a_step_with_traffic_does_not_allocate() {
         }
         seen = seen.max(env.traffic().bodies().len());
     }
-    assert!((30..=31).contains(&seen), "{seen} bodies");
+    assert!((50..=51).contains(&seen), "{seen} bodies");
     assert!(steps > 2000);
     assert_eq!(counted, 0, "{counted} allocations in {steps} steps with traffic");
 }

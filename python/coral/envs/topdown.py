@@ -17,9 +17,10 @@ vehicle, ``view_m`` metres wide):
   (orange), its footprint (4.8 m x 2.1 m box at the pose, red, with a white
   windscreen bar at the front);
 * the other road users (``BatchEnv.agent_poses``, recorded per frame):
-  boxes of their size coloured by kind (:data:`AGENT`: NPC vehicles
-  magenta), with the ego's white windscreen bar at their front for the
-  heading;
+  vehicles as boxes of their size coloured by kind (:data:`AGENT`: NPC
+  vehicles magenta), with the ego's white windscreen bar at their front for
+  the heading; pedestrians as orange circles of their 0.6 m diameter
+  (:data:`CIRCLE_AGENTS`);
 * LiDAR sectors: the 180 degree forward field of view split into the
   histogram's bins (bin 0 rightmost), each drawn out to its measured
   distance (range 30 m; faint where nothing is in range);
@@ -78,7 +79,11 @@ OTHER_OBSTACLE: tuple[RGB, RGB] = ((130, 90, 180), (80, 50, 120))
 #: Agent kind code (``agent_poses`` column 6) -> (name, fill, outline).
 #: Magenta: nothing on the map or the HUD uses it, and it is far from the
 #: ego's red and the parked vehicles' blue.
-AGENT: dict[int, tuple[str, RGB, RGB]] = {1: ("vehicle", (215, 60, 190), (90, 20, 80))}
+AGENT: dict[int, tuple[str, RGB, RGB]] = {1: ("vehicle", (215, 60, 190), (90, 20, 80)),
+                                         2: ("pedestrian", (255, 140, 0), (110, 50, 0))}
+
+#: Agent kind codes drawn as a circle of diameter ``length`` (= ``width``).
+CIRCLE_AGENTS = frozenset({2})
 OTHER_AGENT: tuple[str, RGB, RGB] = ("other", (130, 90, 180), (80, 50, 120))
 #: Columns of an ``agent_poses`` row.
 AGENT_COLUMNS = ("x", "y", "yaw", "length", "width", "speed", "kind")
@@ -418,7 +423,12 @@ def _draw_dynamic(img: Image.Image, view: View, rp: Replay, upto: int, f: Frame,
         if x + r < x0 or x - r > x1 or y + r < y0 or y - r > y1:
             continue
         _, fill, outline = AGENT.get(int(kind), OTHER_AGENT)
-        _draw_car(d, view, float(x), float(y), float(yaw), float(length), float(width), fill, outline)
+        if int(kind) in CIRCLE_AGENTS:
+            cx, cy = view.px(np.array([[x, y]]))[0]
+            rr = max(0.5 * float(length) * view.px_per_m, 1.5)
+            d.ellipse([cx - rr, cy - rr, cx + rr, cy + rr], fill=fill, outline=outline, width=max(1, view.w(0.05)))
+        else:
+            _draw_car(d, view, float(x), float(y), float(yaw), float(length), float(width), fill, outline)
     _draw_car(d, view, f.x, f.y, f.yaw, rp.vehicle_length_m, rp.vehicle_width_m, VEHICLE, (20, 20, 20))
     return img
 

@@ -26,8 +26,10 @@ def __getattr__(name: str) -> Any:
 #: The traffic the autopilot is checked in (``crates/coral-sim/tests/autopilot.rs``):
 #: 10 NPC vehicles per km of driving lane, 20 parked per km of kerb (where the
 #: map has kerb lanes: Town05, Town07), a stalled vehicle on the route in 30 %
-#: of episodes.
-TRAFFIC_CHECK: dict[str, float] = {"vehicles_per_km": 10.0, "parked_per_km": 20.0, "stalled_probability": 0.3}
+#: of episodes, 10 pedestrians per km of sidewalk, each crossing mid-block
+#: 0.1 times a minute.
+TRAFFIC_CHECK: dict[str, float] = {"vehicles_per_km": 10.0, "parked_per_km": 20.0, "stalled_probability": 0.3,
+                                   "pedestrians_per_km": 10.0, "jaywalk_per_min": 0.1}
 
 
 def traffic_check_config() -> dict[str, Any]:

@@ -8,7 +8,8 @@ A *result* is one finished episode: the simulator's episode summary
 * ``reason`` (str): why the episode ended (``coral.sim.quantities.REASONS`` values);
 * ``steps`` (int): simulation steps taken (20 Hz);
 * ``success``, ``collision`` (bool);
-* ``collision_kind`` (optional; ``"static"``, ``"vehicle"`` or None): what
+* ``collision_kind`` (optional; ``"static"``, ``"vehicle"``,
+  ``"pedestrian"`` or None; ``coral.sim.quantities.COLLISION_KINDS``): what
   a collision hit. A collision result without it (written before traffic
   existed) counts as static: the world had nothing else to hit;
 * ``route_completion`` (float in [0, 1]): ``clip(1 - d_final/d0, 0, 1)``;

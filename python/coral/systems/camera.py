@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, Protocol, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from coral._sim import BatchEnv, ConfigError
+from coral._sim import BatchEnv, ConfigError, InputError
 from coral.sim.layout import ObservationLayout
 from coral.sim.quantities import QUANTITY
 from coral.envs.observed import F32
@@ -67,6 +67,20 @@ class VaeEncoder:
         self.dim = int(vae.latent_dim)
 
     def __call__(self, frames: npt.NDArray[np.uint8]) -> F32:
+        k = len(self.vae.classes)
+        if frames.size and int(frames.max()) >= k:
+            # A VAE trained before a class was added (``pedestrian``, id 11)
+            # has one input channel per class it knew: it still encodes
+            # frames without the new class (old VAEs load and run as they
+            # did), but cannot encode one that shows it.
+            from coral.vae import camera_classes
+
+            names = camera_classes()
+            c = int(frames.max())
+            name = names[c] if c < len(names) else f"id {c}"
+            raise InputError(f"the camera shows class {name!r} (id {c}), which this VAE does not know: it was trained on "
+                             f"{k} classes {list(self.vae.classes)}; retrain it on frames with that class "
+                             f"(or turn off what draws it, e.g. traffic.pedestrians_per_km = 0)")
         return self._encode(self.vae, frames)
 
 

@@ -81,7 +81,7 @@ mod tests;
 use serde::{Deserialize, Serialize};
 
 use crate::geom::{heading_vec, left_normal, Vec2};
-use crate::scene::{Geom, ObstacleClass, ObstacleShape, Seen};
+use crate::scene::{ObstacleClass, ObstacleShape, Seen};
 use crate::traffic::{AgentBody, AgentKind};
 use crate::world::World;
 use crate::{Result, SimError};
@@ -113,15 +113,20 @@ pub enum SemanticClass {
     Vegetation = 9,
     /// Parked vehicles and NPC vehicles ([`AgentKind::Vehicle`]).
     Vehicle = 10,
+    /// Pedestrians ([`AgentKind::Pedestrian`]); last, so that the ids
+    /// before it kept their values when it was added.
+    Pedestrian = 11,
 }
 
 /// Class names indexed by id.
-pub const CLASS_NAMES: [&str; 11] =
-    ["sky", "road", "lane_marking", "sidewalk", "ground", "terrain", "building", "wall", "pole", "vegetation", "vehicle"];
+pub const CLASS_NAMES: [&str; 12] = [
+    "sky", "road", "lane_marking", "sidewalk", "ground", "terrain", "building", "wall", "pole", "vegetation", "vehicle",
+    "pedestrian",
+];
 
 impl SemanticClass {
     /// Every class in id order.
-    pub const ALL: [SemanticClass; 11] = [
+    pub const ALL: [SemanticClass; 12] = [
         SemanticClass::Sky,
         SemanticClass::Road,
         SemanticClass::LaneMarking,
@@ -133,6 +138,7 @@ impl SemanticClass {
         SemanticClass::Pole,
         SemanticClass::Vegetation,
         SemanticClass::Vehicle,
+        SemanticClass::Pedestrian,
     ];
 
     pub fn name(self) -> &'static str {
@@ -153,11 +159,12 @@ impl SemanticClass {
     }
 
     /// The class an agent is drawn with. Exhaustive on purpose: a new agent
-    /// kind (pedestrians) must choose its class here, and a class is added
-    /// with the kind that draws it.
+    /// kind must choose its class here, and a class is added with the kind
+    /// that draws it.
     pub fn of_agent(k: AgentKind) -> SemanticClass {
         match k {
             AgentKind::Vehicle => SemanticClass::Vehicle,
+            AgentKind::Pedestrian => SemanticClass::Pedestrian,
         }
     }
 }
@@ -519,7 +526,8 @@ impl Camera {
             let c = a.center;
             let mut span = SlopeSpan::new();
             span.outline(&[to_cam(c + u + w), to_cam(c - u + w), to_cam(c - u - w), to_cam(c + u - w)]);
-            let geom = Geom::Rect { c, u: a.dir, hl: a.half_length_m, hw: a.half_width_m };
+            // A circle's outline is the square about it: conservative.
+            let geom = a.geom();
             self.add_hits(&span, geom.seen_from(cam), a.height_m, first_agent + k as u32, SemanticClass::of_agent(a.kind));
         }
         for u in 0..self.w {

@@ -19,7 +19,7 @@ use crate::lidar::Lidar;
 use crate::map::{LaneHit, LaneId, LaneType, LightState};
 use crate::quantities::{Q, N_QUANTITIES};
 use crate::termination::{self, Counters, Snapshot};
-use crate::traffic::{EgoRoute, EgoState, RouteRun, Traffic};
+use crate::traffic::{AgentCounts, EgoRoute, EgoState, RouteRun, Traffic};
 use crate::vehicle::{Action, Vehicle};
 use crate::world::World;
 
@@ -40,15 +40,18 @@ pub enum CollisionKind {
     Static = 1,
     /// An NPC vehicle.
     Vehicle = 2,
+    /// A pedestrian.
+    Pedestrian = 3,
 }
 
 impl CollisionKind {
-    pub const ALL: [CollisionKind; 2] = [CollisionKind::Static, CollisionKind::Vehicle];
+    pub const ALL: [CollisionKind; 3] = [CollisionKind::Static, CollisionKind::Vehicle, CollisionKind::Pedestrian];
 
     pub fn name(self) -> &'static str {
         match self {
             CollisionKind::Static => "static",
             CollisionKind::Vehicle => "vehicle",
+            CollisionKind::Pedestrian => "pedestrian",
         }
     }
 }
@@ -202,6 +205,28 @@ impl Env {
         &mut self.traffic
     }
 
+    /// The nearest agent ahead on the route, vehicle or pedestrian: bumper
+    /// gap (m) and speed along the route (m/s).
+    fn agent_ahead_now(&self, s_m: f64, half_length_m: f64) -> Option<(f64, f64)> {
+        let v = self.traffic.nearest_on_route(&self.route_runs, s_m, half_length_m);
+        match (v, self.traffic.pedestrian_ahead()) {
+            (Some(a), Some(b)) => Some(if b.0 < a.0 { b } else { a }),
+            (a, b) => a.or(b),
+        }
+    }
+
+    /// Pedestrians this env's episodes get: the density times the map's
+    /// walked sidewalk km.
+    pub fn pedestrian_count(&self) -> usize {
+        let density = self.cfg.traffic.pedestrians_per_km;
+        if density <= 0.0 {
+            return 0;
+        }
+        let fp = self.vehicle.footprint();
+        let tables = self.world.traffic_tables(fp.half_length_m, fp.half_width_m);
+        (density * tables.walk(&self.world.map).sidewalk_km).round() as usize
+    }
+
     /// NPC vehicles this env's episodes get at the current stage: the
     /// density (the stage's, else the config's) times the map's driving km.
     pub fn vehicle_count(&self) -> usize {
@@ -278,15 +303,15 @@ impl Env {
         self.done = None;
         self.collision_kind = None;
         crate::traffic::route_runs(&episode.route, &mut self.route_runs);
-        let n_vehicles = self.vehicle_count();
+        let counts = AgentCounts { vehicles: self.vehicle_count(), pedestrians: self.pedestrian_count() };
         let fp = self.vehicle.footprint();
-        let tables = Traffic::needs_tables(&self.cfg.traffic, n_vehicles).then(|| self.world.traffic_tables(fp.half_length_m, fp.half_width_m));
+        let tables = Traffic::needs_tables(&self.cfg.traffic, counts).then(|| self.world.traffic_tables(fp.half_length_m, fp.half_width_m));
         self.hits.clear();
         map.lanes_at(&st.position, &mut self.hits);
         let on_route = EgoRoute { route: Some(&episode.route), s_m: self.proj.s, runs: &self.route_runs, light: None };
-        self.traffic.reset(map, tables, n_vehicles, episode.traffic_seed(), &EgoState::new(&fp, st.speed_mps, &self.hits),
+        self.traffic.reset(map, tables, counts, episode.traffic_seed(), &EgoState::new(&fp, st.speed_mps, &self.hits),
                            &on_route);
-        self.agent_ahead = self.traffic.nearest_on_route(&self.route_runs, self.proj.s, fp.half_length_m);
+        self.agent_ahead = self.agent_ahead_now(self.proj.s, fp.half_length_m);
         self.episode = Some(episode);
         self.write_obs(obs)
     }
@@ -449,7 +474,7 @@ impl Env {
         // (kind static): it is part of the street, not of the traffic.
         let me = crate::traffic::junction::Obb::new(fp.center, fp.yaw_rad, fp.half_length_m, fp.half_width_m);
         let hits = |bodies: &[crate::traffic::AgentBody]| {
-            bodies.iter().any(|b| b.height_m >= self.cfg.collision_min_height_m && me.overlaps(&b.obb()))
+            bodies.iter().any(|b| b.height_m >= self.cfg.collision_min_height_m && b.overlaps_obb(&me))
         };
         let collision_kind = if world
             .scene
@@ -458,11 +483,13 @@ impl Env {
             || hits(self.traffic.parked_bodies())
         {
             Some(CollisionKind::Static)
+        } else if hits(self.traffic.moving_bodies()) {
+            Some(CollisionKind::Vehicle)
         } else {
-            hits(self.traffic.moving_bodies()).then_some(CollisionKind::Vehicle)
+            hits(self.traffic.pedestrian_bodies()).then_some(CollisionKind::Pedestrian)
         };
         let collision = collision_kind.is_some();
-        let ahead = self.traffic.nearest_on_route(&self.route_runs, proj.s, fp.half_length_m);
+        let ahead = self.agent_ahead_now(proj.s, fp.half_length_m);
         self.agent_ahead = ahead;
 
         // Traffic light at the next stop line on the route.

@@ -719,3 +719,40 @@ fn hitting_a_parked_vehicle_is_a_static_collision() {
     assert_eq!(r.env.summary().unwrap().collision_kind, Some(CollisionKind::Static));
     assert!(r.env.vehicle().state().position.y < -3.0, "it hit the kerb side");
 }
+
+#[test]
+fn hitting_a_pedestrian_is_a_pedestrian_collision_and_the_autopilot_stops_before_one() {
+    // A pedestrian crossing the ego's lane 60 m ahead, standing still there
+    // (speed 0 keeps it on the lane).
+    let w = world(test_maps::straight_road(400.0, 1), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(380.0, -1.75), 0.0, 0.0, vec![]);
+    let mut cfg = EnvConfig::default();
+    cfg.traffic.pedestrians_per_km = 1.3;
+    let place = |r: &mut Run| {
+        assert_eq!(r.env.traffic().n_pedestrians(), 1);
+        r.env.traffic_mut().place_crossing_pedestrian(0, Vec2::new(80.0, -1.75), Vec2::new(80.0, 4.5), 0.0);
+    };
+    let mut r = Run::new(&w, cfg.clone(), ep.clone());
+    place(&mut r);
+    let mut reason = None;
+    for _ in 0..600 {
+        reason = r.step(0.0, 1.0, 0.0);
+        if reason.is_some() {
+            break;
+        }
+    }
+    assert_eq!(reason, Some(TerminationReason::Collision));
+    assert_eq!(r.q(Q::CollisionKind), CollisionKind::Pedestrian as u8 as f32);
+    assert_eq!(r.env.summary().unwrap().collision_kind, Some(CollisionKind::Pedestrian));
+
+    let mut r = Run::new(&w, cfg, ep);
+    place(&mut r);
+    let mut min_gap = f32::INFINITY;
+    for _ in 0..400 {
+        let a = crate::agents::autopilot_action(&r.env.autopilot_view().unwrap(), &crate::agents::AutopilotParams::default());
+        assert_eq!(r.env.step(a, &mut r.obs, &mut r.q).unwrap(), None);
+        min_gap = min_gap.min(r.q(Q::AgentAheadDistance));
+    }
+    assert!(r.env.vehicle().state().speed_mps < 0.05, "waits before the pedestrian");
+    assert!((0.5..5.0).contains(&min_gap), "stopped {min_gap} m before it");
+}

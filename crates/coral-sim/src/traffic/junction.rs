@@ -79,6 +79,21 @@ impl Obb {
         [c + f - l, c + f + l, c - f + l, c - f - l]
     }
 
+    /// Squared distance from `p` to the box (0 inside), m^2.
+    #[inline]
+    pub fn distance2_to(&self, p: Vec2) -> f64 {
+        let d = p - self.center;
+        let dx = (d.dot(&self.dir).abs() - self.half_length_m).max(0.0);
+        let dy = (d.dot(&left_normal(&self.dir)).abs() - self.half_width_m).max(0.0);
+        dx * dx + dy * dy
+    }
+
+    /// Whether the disc of radius `r_m` about `c` touches the box.
+    #[inline]
+    pub fn overlaps_circle(&self, c: Vec2, r_m: f64) -> bool {
+        self.distance2_to(c) <= r_m * r_m
+    }
+
     /// Separating-axis test (touching counts as overlap).
     #[inline]
     pub fn overlaps(&self, o: &Obb) -> bool {

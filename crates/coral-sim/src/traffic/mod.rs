@@ -1,7 +1,9 @@
 //! Traffic: other road users (agents) around the ego, one set per env.
 //!
-//! Phase 1 has one agent kind, [`AgentKind::Vehicle`]: NPC cars with the
-//! ego's body that drive the lane graph.
+//! Two agent kinds: [`AgentKind::Vehicle`], NPC cars with the ego's body
+//! that drive the lane graph (and parked ones), and
+//! [`AgentKind::Pedestrian`], circles that walk the sidewalks and cross the
+//! roads ([`pedestrian`] has their rules and the walk graph).
 //!
 //! # The exact-path model
 //!
@@ -81,10 +83,22 @@
 //! Both draw from their own streams of the episode's traffic seed, so they
 //! replay from the episode spec, and turning them on leaves the NPCs' own
 //! draws as they were.
+//!
+//! # Pedestrians
+//!
+//! [`TrafficConfig::pedestrians_per_km`] per km of walked sidewalk, placed
+//! and stepped from their own stream ([`PED_STREAM`]) of the traffic seed;
+//! they move first in a step, seeing the vehicles where the last step left
+//! them, and the NPCs then see them (see [`pedestrian`]: a pedestrian on a
+//! crossing is a stopped leader on every driving lane under it and just
+//! ahead of it). They come last in [`Traffic::bodies`]
+//! ([`Traffic::pedestrian_bodies`]); hitting one is a collision of kind
+//! `pedestrian`.
 
 pub mod idm;
 pub mod junction;
 pub mod parking;
+pub mod pedestrian;
 pub mod spawn;
 
 use rand::RngExt;
@@ -100,6 +114,7 @@ use crate::vehicle::Footprint;
 pub use idm::IdmParams;
 use junction::{ConflictTable, Obb};
 use parking::ParkingTable;
+use pedestrian::{GapVehicle, PedParams, Pedestrians, WalkTable, PEDESTRIAN_HEIGHT_M, PEDESTRIAN_RADIUS_M};
 use spawn::SpawnTable;
 use crate::scene::Scene;
 
@@ -127,6 +142,17 @@ pub const MAX_PARKED_PER_KM: f64 = 150.0;
 /// Streams of the traffic seed (the NPCs use stream 0).
 const PARKED_STREAM: u64 = 1;
 const STALL_STREAM: u64 = 2;
+const PED_STREAM: u64 = 3;
+
+/// Largest accepted pedestrian density, per km of sidewalk (one every 2 m).
+pub const MAX_PEDESTRIANS_PER_KM: f64 = 500.0;
+
+/// Largest accepted jaywalking rate, per pedestrian and minute of walking.
+pub const MAX_JAYWALK_PER_MIN: f64 = 60.0;
+
+/// NPCs keep this much beyond a pedestrian's radius (on top of the IDM's
+/// minimum gap), m.
+const PED_CLEAR_M: f64 = 0.5;
 
 /// Parked bodies keep at least this much between bumpers, m.
 const PARKED_GAP_M: f64 = 1.0;
@@ -188,6 +214,16 @@ pub struct TrafficConfig {
     /// is drawn from (uniform, and at most the route's length less the two
     /// bodies and a margin), m.
     pub stalled_ahead_m: [f64; 2],
+    /// Pedestrians per km of sidewalk ([`pedestrian::WalkTable::sidewalk_km`]);
+    /// 0 (the default): none. Maps without sidewalks have none whatever the
+    /// value.
+    pub pedestrians_per_km: f64,
+    /// Mid-block crossings, per pedestrian and minute spent walking along a
+    /// sidewalk (a Poisson rate; see [`pedestrian`]); 0 (the default): none.
+    pub jaywalk_per_min: f64,
+    /// A pedestrian starts a crossing only when no vehicle's centre is
+    /// within `half_length + 1 m + speed * crossing_gap_s` of it, s.
+    pub crossing_gap_s: f64,
 }
 
 impl Default for TrafficConfig {
@@ -203,6 +239,9 @@ impl Default for TrafficConfig {
             stalled_probability: 0.0,
             stalled_duration_s: [15.0, 45.0],
             stalled_ahead_m: [40.0, 100.0],
+            pedestrians_per_km: 0.0,
+            jaywalk_per_min: 0.0,
+            crossing_gap_s: 4.0,
         }
     }
 }
@@ -230,6 +269,18 @@ impl TrafficConfig {
         if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
             return Err(SimError::config("traffic.stalled_probability", v, "must be in [0, 1] (per episode)"));
         }
+        let v = self.pedestrians_per_km;
+        if !(v.is_finite() && (0.0..=MAX_PEDESTRIANS_PER_KM).contains(&v)) {
+            return Err(SimError::config("traffic.pedestrians_per_km", v, format!("must be in [0, {MAX_PEDESTRIANS_PER_KM}] pedestrians per km of sidewalk")));
+        }
+        let v = self.jaywalk_per_min;
+        if !(v.is_finite() && (0.0..=MAX_JAYWALK_PER_MIN).contains(&v)) {
+            return Err(SimError::config("traffic.jaywalk_per_min", v, format!("must be in [0, {MAX_JAYWALK_PER_MIN}] per pedestrian and minute")));
+        }
+        let v = self.crossing_gap_s;
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(SimError::config("traffic.crossing_gap_s", v, "must be finite and >= 0 (seconds)"));
+        }
         for (f, [lo, hi]) in [("traffic.stalled_duration_s", self.stalled_duration_s), ("traffic.stalled_ahead_m", self.stalled_ahead_m)] {
             if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo <= hi) {
                 return Err(SimError::config(f, format!("[{lo}, {hi}]"), "must be a range [lo, hi] with 0 <= lo <= hi"));
@@ -247,16 +298,21 @@ pub fn check_density(field: &str, v: f64) -> Result<()> {
     Ok(())
 }
 
-/// What an agent is; pedestrians (a circle body) join in a later phase.
-/// Whether a vehicle moves is not its kind: parked ones are
-/// [`Traffic::parked_bodies`].
+/// What an agent is; the kind decides the body's shape (a vehicle is an
+/// oriented box, a pedestrian a circle). Whether a vehicle moves is not its
+/// kind: parked ones are [`Traffic::parked_bodies`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AgentKind {
     Vehicle,
+    Pedestrian,
 }
 
-/// An agent's body now: an oriented box (m, rad).
+/// An agent's body now (m, rad): an oriented box, or for a
+/// [`AgentKind::Pedestrian`] a circle of radius `half_length_m` (=
+/// `half_width_m`; `yaw_rad`/`dir` are then its walking direction). The
+/// shape follows the kind so that no consumer can pair a kind with the
+/// wrong shape.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AgentBody {
     pub kind: AgentKind,
@@ -271,8 +327,59 @@ pub struct AgentBody {
 }
 
 impl AgentBody {
+    /// Whether the body is a circle (of radius `half_length_m`).
+    #[inline]
+    pub fn is_circle(&self) -> bool {
+        self.kind == AgentKind::Pedestrian
+    }
+
+    /// The body's box; for a circle the square about it (exact tests use
+    /// [`AgentBody::overlaps_obb`] and [`AgentBody::overlaps`]).
     pub fn obb(&self) -> Obb {
         Obb { center: self.center, dir: self.dir, half_length_m: self.half_length_m, half_width_m: self.half_width_m }
+    }
+
+    /// The body as scene geometry (what the LiDAR and camera trace).
+    pub(crate) fn geom(&self) -> crate::scene::Geom {
+        if self.is_circle() {
+            crate::scene::Geom::Circle { c: self.center, r: self.half_length_m }
+        } else {
+            crate::scene::Geom::Rect { c: self.center, u: self.dir, hl: self.half_length_m, hw: self.half_width_m }
+        }
+    }
+
+    /// Exact overlap with a box (touching counts).
+    pub fn overlaps_obb(&self, b: &Obb) -> bool {
+        if self.is_circle() {
+            b.overlaps_circle(self.center, self.half_length_m)
+        } else {
+            b.overlaps(&self.obb())
+        }
+    }
+
+    /// Exact overlap of two bodies (touching counts).
+    pub fn overlaps(&self, o: &AgentBody) -> bool {
+        match (self.is_circle(), o.is_circle()) {
+            (true, true) => {
+                let r = self.half_length_m + o.half_length_m;
+                (self.center - o.center).norm_squared() <= r * r
+            }
+            (true, false) => o.obb().overlaps_circle(self.center, self.half_length_m),
+            (false, _) => o.overlaps_obb(&self.obb()),
+        }
+    }
+}
+
+/// How many agents of each moving kind an episode gets.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct AgentCounts {
+    pub vehicles: usize,
+    pub pedestrians: usize,
+}
+
+impl AgentCounts {
+    pub fn vehicles(n: usize) -> AgentCounts {
+        AgentCounts { vehicles: n, pedestrians: 0 }
     }
 }
 
@@ -283,6 +390,9 @@ pub struct TrafficTables {
     pub conflicts: ConflictTable,
     pub spawn: SpawnTable,
     pub parking: ParkingTable,
+    /// Built on first use: only pedestrians need it, and its pairwise
+    /// search costs up to a second on a CARLA town.
+    walk: std::sync::OnceLock<WalkTable>,
 }
 
 impl TrafficTables {
@@ -290,7 +400,12 @@ impl TrafficTables {
         let conflicts = ConflictTable::build(map, half_length_m, half_width_m);
         let spawn = SpawnTable::build(map, half_length_m);
         let parking = ParkingTable::build(map, scene, half_length_m, half_width_m);
-        TrafficTables { conflicts, spawn, parking }
+        TrafficTables { conflicts, spawn, parking, walk: std::sync::OnceLock::new() }
+    }
+
+    /// The walk graph of `map` (the map these tables were built for).
+    pub fn walk(&self, map: &Map) -> &WalkTable {
+        self.walk.get_or_init(|| WalkTable::build(map))
     }
 }
 
@@ -526,6 +641,18 @@ pub struct Traffic {
     /// Route distance of the first zone ahead the ego does not hold (within
     /// its request horizon), as of the last step.
     ego_wait_d: Option<f64>,
+    peds: Pedestrians,
+    ped_rng: ChaCha8Rng,
+    /// `bodies[n_parked..n_vehicle_bodies]` are the moving vehicles', the
+    /// rest the pedestrians'.
+    n_vehicle_bodies: usize,
+    /// Scratch: the vehicles the pedestrians' gap rule looks at.
+    gap: Vec<GapVehicle>,
+    /// Scratch: lanes under a pedestrian.
+    ped_hits: Vec<LaneHit>,
+    /// The nearest pedestrian on (or stepping onto) the ego's route ahead:
+    /// bumper gap (m) and speed along the route (0), as of the last step.
+    ped_ahead: Option<(f64, f64)>,
 }
 
 impl Traffic {
@@ -558,6 +685,12 @@ impl Traffic {
             ego_n_occupied: 0,
             ego_request_step: u32::MAX,
             ego_wait_d: None,
+            peds: Pedestrians::default(),
+            ped_rng: ChaCha8Rng::seed_from_u64(0),
+            n_vehicle_bodies: 0,
+            gap: Vec::new(),
+            ped_hits: Vec::new(),
+            ped_ahead: None,
         })
     }
 
@@ -582,12 +715,25 @@ impl Traffic {
 
     /// The bodies of the vehicles that drive (stalled ones included).
     pub fn moving_bodies(&self) -> &[AgentBody] {
-        &self.bodies[self.n_parked..]
+        &self.bodies[self.n_parked..self.n_vehicle_bodies]
     }
 
-    /// Whether an episode with `n_vehicles` NPCs needs the traffic tables.
-    pub fn needs_tables(cfg: &TrafficConfig, n_vehicles: usize) -> bool {
-        n_vehicles > 0 || cfg.parked_per_km > 0.0 || cfg.stalled_probability > 0.0
+    /// The pedestrians' bodies (circles).
+    pub fn pedestrian_bodies(&self) -> &[AgentBody] {
+        &self.bodies[self.n_vehicle_bodies..]
+    }
+
+    /// Whether an episode with `counts` agents needs the traffic tables.
+    pub fn needs_tables(cfg: &TrafficConfig, counts: AgentCounts) -> bool {
+        counts.vehicles > 0 || counts.pedestrians > 0 || cfg.parked_per_km > 0.0 || cfg.stalled_probability > 0.0
+    }
+
+    /// The nearest pedestrian on the ego's route ahead, or stepping onto it
+    /// (within [`pedestrian::PREVIEW_M`]), as of the last reset or step:
+    /// the gap from the ego's front to its circle along the route (m) and
+    /// its speed along the route (0: it crosses). None without one.
+    pub fn pedestrian_ahead(&self) -> Option<(f64, f64)> {
+        self.ped_ahead
     }
 
     /// Route distance from the ego (as of the last step) to the first
@@ -605,21 +751,27 @@ impl Traffic {
         &mut self,
         map: &Map,
         tables: Option<std::sync::Arc<TrafficTables>>,
-        n_vehicles: usize,
+        counts: AgentCounts,
         seed: u64,
         ego: &EgoState<'_>,
         route: &EgoRoute<'_>,
     ) {
+        let n_vehicles = counts.vehicles;
         self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self.ped_rng = ChaCha8Rng::seed_from_u64(seed);
+        self.ped_rng.set_stream(PED_STREAM);
         self.step = 0;
         self.npcs.clear();
+        self.peds.peds.clear();
         self.bodies.clear();
         self.n_parked = 0;
+        self.n_vehicle_bodies = 0;
+        self.ped_ahead = None;
         self.ego_n_granted = 0;
         self.ego_n_occupied = 0;
         self.ego_request_step = u32::MAX;
         self.ego_wait_d = None;
-        if !Self::needs_tables(&self.cfg, n_vehicles) {
+        if !Self::needs_tables(&self.cfg, counts) {
             return;
         }
         let tables = tables.expect("traffic tables where Traffic::needs_tables");
@@ -652,8 +804,62 @@ impl Traffic {
         for i in 0..n_vehicles {
             self.spawn(&tables, map, i, ego, route);
         }
+        if counts.pedestrians > 0 {
+            let walk = tables.walk(map);
+            let (hl, hw) = (self.half_length_m, self.half_width_m);
+            let r = PEDESTRIAN_RADIUS_M + PED_CLEAR_M;
+            let ego_box = Obb::new(ego.center, ego.yaw_rad, ego.half_length_m, ego.half_width_m);
+            let npcs = &self.npcs;
+            let parked = &self.bodies[..self.n_parked];
+            // Clear of every vehicle body, the ego's included.
+            let blocked = |p: Vec2| {
+                ego_box.overlaps_circle(p, r)
+                    || parked.iter().any(|b| b.obb().overlaps_circle(p, r))
+                    || npcs.iter().filter(|n| n.active).any(|n| Obb { center: n.pos, dir: n.dir, half_length_m: hl, half_width_m: hw }.overlaps_circle(p, r))
+            };
+            self.peds.reset(map, walk, counts.pedestrians, &mut self.ped_rng, &blocked);
+            let n = self.npcs.len();
+            self.gap.reserve((n + 1).saturating_sub(self.gap.capacity()));
+            self.ped_hits.reserve(16usize.saturating_sub(self.ped_hits.capacity()));
+            // Each pedestrian on a crossing: two points, a few lanes each.
+            let cap = 2 * n + 16 + 8 * self.peds.peds.len();
+            self.occ.reserve(cap.saturating_sub(self.occ.capacity()));
+            self.bodies.reserve((self.n_parked + n + self.peds.peds.len()).saturating_sub(self.bodies.capacity()));
+        }
+        if !self.peds.peds.is_empty() {
+            self.ped_ahead = self.find_pedestrian_ahead(map, tables.walk(map), ego, route);
+        }
         self.tables = Some(tables);
         self.write_bodies();
+    }
+
+    /// See [`Traffic::pedestrian_ahead`].
+    fn find_pedestrian_ahead(&mut self, map: &Map, walk: &WalkTable, ego: &EgoState<'_>, route: &EgoRoute<'_>) -> Option<(f64, f64)> {
+        let mut best: Option<(f64, f64)> = None;
+        for ped in &self.peds.peds {
+            let Some(preview) = ped.on_road(walk) else { continue };
+            for q in [ped.pos, preview] {
+                self.ped_hits.clear();
+                map.lanes_at(&q, &mut self.ped_hits);
+                for h in &self.ped_hits {
+                    for r in route.runs.iter().filter(|r| r.lane == h.lane && h.s >= r.s0_m && h.s <= r.s1_m) {
+                        let d = r.d0_m + (h.s - r.s0_m) - route.s_m;
+                        if d > 0.0 {
+                            let gap = d - ego.half_length_m - PEDESTRIAN_RADIUS_M;
+                            if best.is_none_or(|b| gap < b.0) {
+                                best = Some((gap, 0.0));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        best
+    }
+
+    /// Number of pedestrians placed.
+    pub fn n_pedestrians(&self) -> usize {
+        self.peds.peds.len()
     }
 
     /// Places the episode's parked vehicles (stream [`PARKED_STREAM`] of
@@ -780,6 +986,12 @@ impl Traffic {
             if self.npcs.iter().enumerate().any(|(j, o)| j != i && o.active && (o.pos - p).norm_squared() < clear2) {
                 continue;
             }
+            // Nor on a pedestrian (one on a crossing, or where a sidewalk
+            // runs over the road).
+            let ped_clear = hl + PEDESTRIAN_RADIUS_M + 1.0;
+            if self.peds.peds.iter().any(|o| (o.pos - p).norm_squared() < ped_clear * ped_clear) {
+                continue;
+            }
             // Not on the ego's route just ahead of it.
             if let Some(r) = route.route {
                 let proj = r.polyline().project(&p);
@@ -818,6 +1030,19 @@ impl Traffic {
     pub(crate) fn place(&mut self, map: &Map, i: usize, lane: LaneId, s: f64, v_mps: f64) {
         self.release_all(i);
         self.put(map, i, lane, s, v_mps);
+        self.write_bodies();
+    }
+
+    /// Makes pedestrian `i` (one more if `i` is the count) cross from `a`
+    /// to `b` at `speed_mps` (tests set up scenes with it).
+    #[cfg(test)]
+    pub(crate) fn place_crossing_pedestrian(&mut self, i: usize, a: Vec2, b: Vec2, speed_mps: f64) {
+        let p = pedestrian::Pedestrian::crossing(a, b, speed_mps);
+        if i == self.peds.peds.len() {
+            self.peds.peds.push(p);
+        } else {
+            self.peds.peds[i] = p;
+        }
         self.write_bodies();
     }
 
@@ -869,6 +1094,34 @@ impl Traffic {
         n.pos = a + (b - a) * u;
         n.dir = (b - a) / len;
         n.yaw = n.dir.y.atan2(n.dir.x);
+    }
+
+    /// Whether NPC `i` moving `ds` m along its lane would bring its body
+    /// nearer a pedestrian it is within [`pedestrian::BODY_CLEAR_M`] of.
+    fn npc_steps_into_pedestrian(&self, map: &Map, i: usize, ds: f64) -> bool {
+        let n = &self.npcs[i];
+        let (hl, hw) = (self.half_length_m, self.half_width_m);
+        let r = PEDESTRIAN_RADIUS_M + pedestrian::BODY_CLEAR_M;
+        let reach = hl.hypot(hw) + r + ds;
+        let now = Obb { center: n.pos, dir: n.dir, half_length_m: hl, half_width_m: hw };
+        let mut next: Option<Obb> = None;
+        for ped in &self.peds.peds {
+            if (ped.pos - n.pos).norm_squared() > reach * reach {
+                continue;
+            }
+            // The pose after the move, on the current lane (a lane joint
+            // within one step changes the heading by little).
+            let b = *next.get_or_insert_with(|| {
+                let lane = map.lane(n.path[0]);
+                let s1 = (n.s + ds).min(lane.length());
+                Obb::new(lane.centerline.point_at(s1), lane.centerline.heading_at(s1), hl, hw)
+            });
+            let d2 = b.distance2_to(ped.pos);
+            if d2 <= r * r && d2 < now.distance2_to(ped.pos) {
+                return true;
+            }
+        }
+        false
     }
 
     /// How many holds of zone `z` are the ego's (granted and occupied).
@@ -1012,6 +1265,19 @@ impl Traffic {
                 speed_mps: n.v,
             });
         }
+        self.n_vehicle_bodies = self.bodies.len();
+        for p in &self.peds.peds {
+            self.bodies.push(AgentBody {
+                kind: AgentKind::Pedestrian,
+                center: p.pos,
+                yaw_rad: p.heading.y.atan2(p.heading.x),
+                dir: p.heading,
+                half_length_m: PEDESTRIAN_RADIUS_M,
+                half_width_m: PEDESTRIAN_RADIUS_M,
+                height_m: PEDESTRIAN_HEIGHT_M,
+                speed_mps: p.speed_mps,
+            });
+        }
     }
 
     /// Advances every NPC by `dt_s`; `time_s` is the episode time after the
@@ -1025,7 +1291,7 @@ impl Traffic {
         ego: &EgoState<'_>,
         route: &EgoRoute<'_>,
     ) {
-        if self.npcs.is_empty() {
+        if self.npcs.is_empty() && self.peds.peds.is_empty() {
             return;
         }
         self.step += 1;
@@ -1035,6 +1301,21 @@ impl Traffic {
         let zones = &tables.conflicts;
         let p = self.cfg.idm;
         let hl = self.half_length_m;
+
+        // Pedestrians first, against the vehicles where the last step left
+        // them (the ego where it is now).
+        if !self.peds.peds.is_empty() {
+            self.gap.clear();
+            let ego_box = Obb::new(ego.center, ego.yaw_rad, ego.half_length_m, ego.half_width_m);
+            self.gap.push(GapVehicle { body: ego_box, speed_mps: ego.speed_mps });
+            for n in self.npcs.iter().filter(|n| n.active) {
+                let body = Obb { center: n.pos, dir: n.dir, half_length_m: hl, half_width_m: self.half_width_m };
+                self.gap.push(GapVehicle { body, speed_mps: n.v });
+            }
+            let pp = PedParams { jaywalk_per_min: self.cfg.jaywalk_per_min, crossing_gap_s: self.cfg.crossing_gap_s };
+            self.peds.step(map, tables.walk(map), &mut self.ped_rng, &pp, dt_s, time_s, light_offsets_s, &self.gap);
+            self.ped_ahead = self.find_pedestrian_ahead(map, tables.walk(map), ego, route);
+        }
 
         // Who is where: every NPC centre (and its rear over the previous
         // lane), and the ego wherever its centre is on a driving lane.
@@ -1056,6 +1337,25 @@ impl Traffic {
             let along = (ego.yaw_rad - lane.centerline.heading_at(h.s)).cos() * ego.speed_mps;
             let key = occ_key(h.lane, h.s);
             self.occ.push(Occ { key, lane: h.lane, s: h.s, agent: EGO, half_length_m: ego.half_length_m, v: along.max(0.0) });
+        }
+        // A pedestrian on a crossing: a stopped agent on every driving lane
+        // under it and under the point it steps to next.
+        let first_ped = self.npcs.len() as u32;
+        let walk = tables.walk(map);
+        for (j, ped) in self.peds.peds.iter().enumerate() {
+            let Some(preview) = ped.on_road(walk) else { continue };
+            for q in [ped.pos, preview] {
+                self.ped_hits.clear();
+                map.lanes_at(&q, &mut self.ped_hits);
+                for h in &self.ped_hits {
+                    if map.lane(h.lane).kind != LaneType::Driving {
+                        continue;
+                    }
+                    let key = occ_key(h.lane, h.s);
+                    let half = PEDESTRIAN_RADIUS_M + PED_CLEAR_M;
+                    self.occ.push(Occ { key, lane: h.lane, s: h.s, agent: first_ped + j as u32, half_length_m: half, v: 0.0 });
+                }
+            }
         }
         self.occ.sort_unstable_by_key(|o| (o.key, o.agent));
 
@@ -1093,6 +1393,13 @@ impl Traffic {
                 let lo = self.occ.partition_point(|o| o.lane < lane);
                 for o in self.occ[lo..].iter().take_while(|o| o.lane == lane) {
                     if o.agent == i as u32 || (k == 0 && o.s <= n.s) {
+                        continue;
+                    }
+                    // A pedestrian beside the body, not ahead of its front:
+                    // stopping would leave the body across its way (it
+                    // waits for the NPC instead; see `pedestrian`).
+                    let is_ped = o.agent != EGO && o.agent >= first_ped;
+                    if is_ped && base + o.s <= hl {
                         continue;
                     }
                     let d = base + o.s;
@@ -1299,6 +1606,12 @@ impl Traffic {
             if ds > limit {
                 ds = limit;
                 v_new = v_new.min(ds / dt_s);
+            }
+            // Never nearer a pedestrian the body is already within
+            // `BODY_CLEAR_M` of (one beside it, which no leader sees).
+            if ds > 0.0 && self.npc_steps_into_pedestrian(map, i, ds) {
+                ds = 0.0;
+                v_new = 0.0;
             }
             let n = &mut self.npcs[i];
             n.v = v_new;

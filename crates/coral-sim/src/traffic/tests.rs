@@ -20,7 +20,7 @@ fn no_scene() -> crate::scene::Scene {
 fn traffic(map: &Map, n: usize, seed: u64, cfg: TrafficConfig) -> Traffic {
     let mut t = Traffic::new(cfg, HL, HW).unwrap();
     let tables = Arc::new(TrafficTables::build(map, &no_scene(), HL, HW));
-    t.reset(map, Some(tables), n, seed, &far_ego(), &NO_ROUTE);
+    t.reset(map, Some(tables), AgentCounts::vehicles(n), seed, &far_ego(), &NO_ROUTE);
     t
 }
 
@@ -130,7 +130,7 @@ fn same_seed_same_traffic_and_different_seeds_differ() {
 fn zero_vehicles_is_no_traffic() {
     let map = Map::build(test_maps::straight_road(100.0, 1)).unwrap();
     let mut t = Traffic::new(TrafficConfig::default(), HL, HW).unwrap();
-    t.reset(&map, None, 0, 1, &far_ego(), &NO_ROUTE);
+    t.reset(&map, None, AgentCounts::vehicles(0), 1, &far_ego(), &NO_ROUTE);
     t.step(&map, 0.05, 0.05, &[], &far_ego(), &NO_ROUTE);
     assert!(t.bodies().is_empty());
     assert_eq!(t.n_vehicles(), 0);
@@ -205,7 +205,7 @@ fn parked_vehicles_stand_wholly_off_the_driving_surface() {
     let cfg = TrafficConfig { parked_per_km: 20.0, ..Default::default() };
     let mut tr = Traffic::new(cfg, HL, HW).unwrap();
     let tables = Arc::new(TrafficTables::build(&map, &no_scene(), HL, HW));
-    tr.reset(&map, Some(tables.clone()), 0, 7, &far_ego(), &NO_ROUTE);
+    tr.reset(&map, Some(tables.clone()), AgentCounts::vehicles(0), 7, &far_ego(), &NO_ROUTE);
     let parked = tr.parked_bodies().to_vec();
     assert_eq!(parked.len(), 6, "round(20 per km x {} km)", t.kerb_km);
     assert_eq!(tr.bodies().len(), 6);
@@ -224,15 +224,15 @@ fn parked_vehicles_stand_wholly_off_the_driving_surface() {
     tr.step(&map, 0.05, 0.05, &[], &far_ego(), &NO_ROUTE);
     assert_eq!(tr.parked_bodies(), &parked[..]);
     let mut again = Traffic::new(cfg, HL, HW).unwrap();
-    again.reset(&map, Some(tables.clone()), 0, 7, &far_ego(), &NO_ROUTE);
+    again.reset(&map, Some(tables.clone()), AgentCounts::vehicles(0), 7, &far_ego(), &NO_ROUTE);
     assert_eq!(again.parked_bodies(), &parked[..]);
-    again.reset(&map, Some(tables.clone()), 0, 8, &far_ego(), &NO_ROUTE);
+    again.reset(&map, Some(tables.clone()), AgentCounts::vehicles(0), 8, &far_ego(), &NO_ROUTE);
     assert_ne!(again.parked_bodies(), &parked[..]);
     // No spot within spawn_clearance_m of the ego's start.
     let start = parked[0].center;
     let ego = EgoState { center: start, ..far_ego() };
     for seed in 0..20 {
-        again.reset(&map, Some(tables.clone()), 0, seed, &ego, &NO_ROUTE);
+        again.reset(&map, Some(tables.clone()), AgentCounts::vehicles(0), seed, &ego, &NO_ROUTE);
         assert!(again.parked_bodies().iter().all(|b| (b.center - start).norm() >= cfg.spawn_clearance_m));
     }
     // A map without kerb lanes has no kerb space.
@@ -290,7 +290,7 @@ fn a_stalled_vehicle_stands_its_time_on_the_route_then_drives_on() {
     let ego = EgoState { center: Vec2::new(ep.start.x, ep.start.y), yaw_rad: ep.start.yaw_rad, ..far_ego() };
     let s_ego = map.lane(lane).frame(&ego.center).s;
     let on = EgoRoute { route: Some(route), s_m: 0.0, runs: &runs, light: None };
-    t.reset(&map, Some(tables), 0, 3, &ego, &on);
+    t.reset(&map, Some(tables), AgentCounts::vehicles(0), 3, &ego, &on);
     assert_eq!(t.n_vehicles(), 1);
     assert_eq!((t.stats().stalls, t.stats().failed_stalls), (1, 0));
     let (l, s0) = t.lane_position(0);
@@ -316,7 +316,7 @@ fn a_stalled_vehicle_stands_its_time_on_the_route_then_drives_on() {
     let plain = |c: TrafficConfig| {
         let mut t = Traffic::new(c, HL, HW).unwrap();
         let tables = Arc::new(TrafficTables::build(&map, &no_scene(), HL, HW));
-        t.reset(&map, Some(tables), 4, 9, &ego, &on);
+        t.reset(&map, Some(tables), AgentCounts::vehicles(4), 9, &ego, &on);
         t.bodies().to_vec()
     };
     assert_eq!(plain(TrafficConfig::default()), plain(TrafficConfig { stalled_probability: 0.0, ..cfg }));
@@ -355,4 +355,81 @@ fn new_traffic_keys_are_checked() {
     assert!(e.contains("queue_gap_m"), "{e}");
     let c = crate::config::EnvConfig::from_json(r#"{"traffic": {"parked_per_km": 12, "stalled_probability": 0.5, "stalled_duration_s": [5, 6]}}"#).unwrap();
     assert_eq!((c.traffic.parked_per_km, c.traffic.stalled_probability, c.traffic.stalled_duration_s), (12.0, 0.5, [5.0, 6.0]));
+}
+
+#[test]
+fn an_npc_stops_before_a_crossing_pedestrian_and_drives_on_after() {
+    // An NPC at 10 m/s towards a pedestrian crossing both lanes at x = 60
+    // (from the eastbound lane to the north sidewalk).
+    let map = Map::build(test_maps::straight_road(400.0, 1)).unwrap();
+    let lane = eastbound(&map);
+    let cfg = TrafficConfig { pedestrians_per_km: 1.0, ..TrafficConfig::default() };
+    let mut t = Traffic::new(cfg, HL, HW).unwrap();
+    let tables = Arc::new(TrafficTables::build(&map, &no_scene(), HL, HW));
+    t.reset(&map, Some(tables), AgentCounts { vehicles: 1, pedestrians: 1 }, 1, &far_ego(), &NO_ROUTE);
+    t.place(&map, 0, lane, 20.0, 10.0);
+    // Slow (0.25 m/s), so that it is still on the lane when the car comes.
+    t.place_crossing_pedestrian(0, Vec2::new(60.0, -3.0), Vec2::new(60.0, 4.5), 0.25);
+    let mut min_clear = f64::INFINITY;
+    let mut stopped = false;
+    for k in 0..600 {
+        t.step(&map, 0.05, 0.05 * k as f64, &[], &far_ego(), &NO_ROUTE);
+        let (car, ped) = (t.moving_bodies()[0], t.pedestrian_bodies()[0]);
+        assert!(!ped.overlaps(&car), "step {k}: the NPC hit the pedestrian");
+        // While the pedestrian's circle reaches across the car's left
+        // side (y = -1.75 + HW), the car's front stays short of it.
+        if (ped.center.x - 60.0).abs() < 1e-9 && ped.center.y - PEDESTRIAN_RADIUS_M < -1.75 + HW {
+            min_clear = min_clear.min(ped.center.x - PEDESTRIAN_RADIUS_M - (car.center.x + HL));
+            stopped |= car.speed_mps < 0.05;
+        }
+    }
+    assert!(stopped, "the NPC stopped for the pedestrian");
+    assert!(min_clear > 0.5, "front {min_clear} m from the pedestrian");
+    let (_, s) = t.lane_position(0);
+    assert!(s > 100.0, "the NPC drove on after the pedestrian crossed: s = {s}");
+}
+
+#[test]
+fn the_walk_graph_of_a_junction_network_has_signalized_crossings() {
+    let map = Map::build(test_maps::grid("grid", 3, 80.0, &NetOpts::default())).unwrap();
+    let w = pedestrian::WalkTable::build(&map);
+    assert!(w.sidewalk_km > 0.5, "{} km", w.sidewalk_km);
+    assert!(w.n_crossings() >= 9 && w.n_signalized() > 0, "{} crossings, {} signalized", w.n_crossings(), w.n_signalized());
+    // (The grid's junction outlines cover its corners, so it has no joins;
+    // the towns have them, see tests/pedestrian_towns.rs.)
+    // Every crossing lies across a driving surface and is at most 30 m.
+    for c in 0..w.n_crossings() as u32 {
+        let x = w.crossing(c);
+        let mid = (x.a + x.b) * 0.5;
+        assert!((x.b - x.a).norm() <= pedestrian::MAX_CROSSING_M);
+        assert_eq!(map.surface_at(&mid), crate::map::Surface::Driving, "crossing {c} at {mid:?}");
+    }
+}
+
+#[test]
+fn pedestrians_replay_from_the_seed_and_config_is_checked() {
+    let map = Map::build(test_maps::grid("grid", 3, 80.0, &NetOpts::default())).unwrap();
+    let cfg = TrafficConfig { pedestrians_per_km: 20.0, jaywalk_per_min: 2.0, ..TrafficConfig::default() };
+    let tables = Arc::new(TrafficTables::build(&map, &no_scene(), HL, HW));
+    let run = |seed: u64| {
+        let mut t = Traffic::new(cfg, HL, HW).unwrap();
+        t.reset(&map, Some(tables.clone()), AgentCounts { vehicles: 6, pedestrians: 15 }, seed, &far_ego(), &NO_ROUTE);
+        let mut trace = Vec::new();
+        for k in 0..2000 {
+            t.step(&map, 0.05, 0.05 * k as f64, &[], &far_ego(), &NO_ROUTE);
+            trace.extend(t.pedestrian_bodies().iter().map(|b| (b.center.x.to_bits(), b.center.y.to_bits())));
+        }
+        assert_eq!(t.pedestrian_bodies().len(), 15);
+        trace
+    };
+    assert_eq!(run(4), run(4));
+    assert_ne!(run(4), run(5));
+    for (field, bad) in [
+        ("traffic.pedestrians_per_km", TrafficConfig { pedestrians_per_km: -1.0, ..cfg }),
+        ("traffic.jaywalk_per_min", TrafficConfig { jaywalk_per_min: f64::NAN, ..cfg }),
+        ("traffic.crossing_gap_s", TrafficConfig { crossing_gap_s: -0.1, ..cfg }),
+    ] {
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains(field), "{e}");
+    }
 }
