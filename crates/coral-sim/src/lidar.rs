@@ -682,7 +682,16 @@ mod tests {
         }
     }
 
+    /// The agent as a static obstacle of the same shape: a pedestrian's
+    /// circle, a vehicle's box.
     fn as_obstacle(a: &AgentBody) -> Obstacle {
+        if a.is_circle() {
+            return Obstacle {
+                shape: ObstacleShape::Circle { center: [a.center.x, a.center.y], radius_m: a.half_length_m },
+                height_m: a.height_m,
+                class: ObstacleClass::Pole,
+            };
+        }
         Obstacle {
             shape: ObstacleShape::Box {
                 center: [a.center.x, a.center.y],
@@ -776,18 +785,6 @@ mod tests {
         }
     }
 
-    fn as_scene_obstacle(a: &AgentBody) -> Obstacle {
-        if a.is_circle() {
-            Obstacle {
-                shape: ObstacleShape::Circle { center: [a.center.x, a.center.y], radius_m: a.half_length_m },
-                height_m: a.height_m,
-                class: ObstacleClass::Pole,
-            }
-        } else {
-            as_obstacle(a)
-        }
-    }
-
     #[test]
     fn pedestrian_between_two_ray_angles_is_seen() {
         // 16 bins of 11.25 degrees: a 0.6 m pedestrian at 25 m spans 1.4
@@ -797,7 +794,7 @@ mod tests {
         let a = boundary_angle(n, 6.3);
         let c = polar(25.0, a);
         let p = ped(c.x, c.y);
-        let scene = Scene::new(vec![as_scene_obstacle(&p)]).unwrap();
+        let scene = Scene::new(vec![as_obstacle(&p)]).unwrap();
         for j in [6.0, 6.5, 7.0] {
             let d = polar(1.0, boundary_angle(n, j));
             assert_eq!(scene.cast_ray(Vec2::zeros(), d, R, 0.0), None, "ray {j} should miss");
@@ -830,7 +827,7 @@ mod tests {
                 .collect();
             agents.extend((0..40).map(|_| ped(rng.range(-30.0, 30.0), rng.range(-30.0, 30.0))));
             let mut merged = statics.clone();
-            merged.extend(agents.iter().map(as_scene_obstacle));
+            merged.extend(agents.iter().map(as_obstacle));
             let (scene, both) = (Scene::new(statics.clone()).unwrap(), Scene::new(merged).unwrap());
             let mut peds_only = statics;
             peds_only.extend(agents.iter().filter(|a| !a.is_circle()).map(as_obstacle));

@@ -144,6 +144,11 @@ fn bad_config_values_name_the_field() {
         (r#"{"spawn_clearance_m": -2}"#, "traffic.spawn_clearance_m"),
         (r#"{"stuck_respawn_s": 0}"#, "traffic.stuck_respawn_s"),
         (r#"{"idm": {"comfort_decel_mps2": 0}}"#, "traffic.idm.comfort_decel_mps2"),
+        (r#"{"parked_per_km": -1}"#, "traffic.parked_per_km"),
+        (r#"{"parked_per_km": 1e9}"#, "traffic.parked_per_km"),
+        (r#"{"stalled_probability": 1.5}"#, "traffic.stalled_probability"),
+        (r#"{"stalled_duration_s": [30, 10]}"#, "traffic.stalled_duration_s"),
+        (r#"{"stalled_ahead_m": [-1, 10]}"#, "traffic.stalled_ahead_m"),
     ] {
         let full = format!(r#"{{"traffic": {json}}}"#);
         let e = crate::config::EnvConfig::from_json(&full).unwrap_err().to_string();
@@ -340,17 +345,7 @@ fn npcs_queue_behind_a_stalled_vehicle() {
 }
 
 #[test]
-fn new_traffic_keys_are_checked() {
-    for (json, field) in [
-        (r#"{"parked_per_km": -1}"#, "traffic.parked_per_km"),
-        (r#"{"parked_per_km": 1e9}"#, "traffic.parked_per_km"),
-        (r#"{"stalled_probability": 1.5}"#, "traffic.stalled_probability"),
-        (r#"{"stalled_duration_s": [30, 10]}"#, "traffic.stalled_duration_s"),
-        (r#"{"stalled_ahead_m": [-1, 10]}"#, "traffic.stalled_ahead_m"),
-    ] {
-        let e = crate::config::EnvConfig::from_json(&format!(r#"{{"traffic": {json}}}"#)).unwrap_err().to_string();
-        assert!(e.contains(field), "{json}: {e}");
-    }
+fn the_phase_2_keys_are_read_and_queue_gap_is_checked() {
     let e = crate::config::EnvConfig::from_json(r#"{"queue_gap_m": 0}"#).unwrap_err().to_string();
     assert!(e.contains("queue_gap_m"), "{e}");
     let c = crate::config::EnvConfig::from_json(r#"{"traffic": {"parked_per_km": 12, "stalled_probability": 0.5, "stalled_duration_s": [5, 6]}}"#).unwrap();
