@@ -69,6 +69,8 @@ def test_minimal_study_loads(tmp_path: Path) -> None:
     (('system = "coral"', 'system = "coral"\nvae_latent = 64'), "arm[0].vae_latent"),
     (('map = "grid"', 'map = "nowhere/Town99.xodr"'), "map = 'nowhere/Town99.xodr'"),
     (("[[arm]]", '[eval.transfer]\narms = ["b"]\nmaps = ["compact"]\n[[arm]]'), "eval.transfer.arms"),
+    (("n = 2", "n = 2\ntraffic = { vehicles_per_km = -1 }"), "eval.lists.fixed.traffic"),
+    (("n = 2", "n = 2\ntraffic = { vehicles = 3 }"), "unknown field `vehicles`"),
 ])
 def test_bad_study_file_names_the_file_and_field(tmp_path: Path, change: tuple[str, str], field: str) -> None:
     assert change[0] in MINIMAL
@@ -76,6 +78,21 @@ def test_bad_study_file_names_the_file_and_field(tmp_path: Path, change: tuple[s
     with pytest.raises(ConfigError) as e:
         load_study(p)
     assert str(p) in str(e.value) and field in str(e.value), str(e.value)
+
+
+def test_an_eval_list_with_traffic_evaluates_in_it(tmp_path: Path) -> None:
+    text = MINIMAL.replace("n = 2", "n = 2\ntraffic = { vehicles_per_km = 10.0, idm = { time_headway_s = 1.2 } }")
+    s = load_study(_write(tmp_path, text))
+    assert s.lists[0].traffic == {"vehicles_per_km": 10.0, "idm": {"time_headway_s": 1.2}}
+    ev = [j for j in expand(s) if j.kind == "eval"][0]
+    i = ev.argv.index("--traffic")
+    assert ev.argv[i:i + 4] == ("--traffic", "idm.time_headway_s=1.2", "--traffic", "vehicles_per_km=10.0")
+    static = [j for j in expand(load_study(_write(tmp_path, MINIMAL))) if j.kind == "eval"][0]
+    assert "--traffic" not in static.argv, "a static list's command is what it was"
+    from coral.cli import build_parser, traffic_table
+
+    args = build_parser().parse_args(list(ev.argv))
+    assert traffic_table(args.traffic) == s.lists[0].traffic, "coral eval reads back the list's table"
 
 
 @needs_maps

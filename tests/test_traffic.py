@@ -256,3 +256,92 @@ def test_pedestrians_are_circles_in_agent_poses_and_replay(world: World) -> None
     assert np.array_equal(again.agent_poses(0), rows)
     with pytest.raises(ConfigError, match="traffic.jaywalk_per_min"):
         BatchEnv(world, 1, config=traffic_config(1.0, jaywalk_per_min=-1.0))
+
+
+def traffic_training_config(traffic: dict[str, Any], stage_keys: dict[int, dict[str, Any]]) -> Any:
+    """The paper config with a ``[traffic]`` table and some stages' own
+    densities, as a TOML file with those tables would read."""
+    from coral.config import DEFAULT_CONFIG, config_from_dict, read_tables
+
+    data = read_tables(DEFAULT_CONFIG)
+    data["traffic"] = traffic
+    data["stage"] = [{**st, **stage_keys.get(k, {})} for k, st in enumerate(data["stage"])]
+    return config_from_dict(data, "coral-traffic.toml")
+
+
+def test_a_training_config_sets_traffic_and_each_stage_its_own_densities(world: World) -> None:
+    from coral.config import load_config
+    from coral.training.train import env_config
+
+    assert load_config().traffic == {} and "traffic" not in env_config(load_config(), load_config().stage[4]), \
+        "the paper's config has no traffic, and its env config is what it was"
+    cfg = traffic_training_config({"vehicles_per_km": 2.0, "pedestrians_per_km": 4.0},
+                                  {0: {"vehicles_per_km": 0.0, "pedestrians_per_km": 0.0}, 4: {"vehicles_per_km": 8.0}})
+    counts = []
+    for k in (0, 2, 4):
+        env = env_config(cfg, cfg.stage[k])
+        assert env["traffic"] == {"vehicles_per_km": 2.0, "pedestrians_per_km": 4.0}
+        b = BatchEnv(world, 1, config=json.dumps(env), seed=0, threads=1)
+        b.reset()
+        counts.append(len(b.agent_poses(0)))
+    assert counts[0] == 0, "stage 0 sets no traffic of its own: none"
+    assert 0 < counts[1] < counts[2], "stage 2 runs the table's densities, stage 4 more vehicles"
+    # The simulator checks the table and each stage's densities at load,
+    # naming the file, the stage and the key.
+    with pytest.raises(ConfigError, match=r"coral-traffic\.toml: \[\[stage\]\] 3: .*stage\.pedestrians_per_km = -1"):
+        traffic_training_config({}, {3: {"pedestrians_per_km": -1.0}})
+    with pytest.raises(ConfigError, match=r"coral-traffic\.toml: \[traffic\]: .*vehicles_per_kilometre"):
+        traffic_training_config({"vehicles_per_kilometre": 3.0}, {})
+    with pytest.raises(ConfigError, match=r"\[traffic\]: .*traffic\.stalled_probability = 2"):
+        load_config(overrides={"traffic.stalled_probability": 2.0})
+
+
+def test_a_run_trains_and_evaluates_its_stages_in_its_traffic(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from coral.training.train import RunSpec, train
+
+    cfg = traffic_training_config({"vehicles_per_km": 6.0, "pedestrians_per_km": 10.0},
+                                  {4: {"stalled_probability": 1.0}})
+    tiny = {"train.stage_eval_episodes": 2, "train.stage_eval_min_steps": 0, "train.episode_step_limit": 60,
+            "train.checkpoint_every_steps": 0,
+            "ppo.n_steps": 256, "ppo.batch_size": 128, "ppo.n_epochs": 1, "train.n_envs": 2}
+    from coral.config import as_dict, config_from_dict
+
+    data = as_dict(cfg)
+    for key, value in tiny.items():
+        section, name = key.split(".")
+        data[section][name] = value
+    run = tmp_path / "run"
+    train(RunSpec(config=config_from_dict(data, "tiny-traffic"), map="compact", out=run, seed=0, total_steps=1280,
+                  progress=False))
+    recorded = json.loads((run / "config.json").read_text())
+    assert recorded["traffic"] == {"vehicles_per_km": 6.0, "pedestrians_per_km": 10.0}
+    assert recorded["stage"][4]["stalled_probability"] == 1.0
+    evals = sorted((run / "stage_evals").glob("*.jsonl"))
+    assert evals, "the stages were evaluated"
+
+
+def test_the_traffic_curriculum_scales_the_table_per_stage() -> None:
+    from coral.config import DEFAULT_CONFIG, load_config
+    from coral.training.curriculum import Curriculum
+
+    cfg = load_config(DEFAULT_CONFIG.parent / "coral-traffic.toml")
+    cur = Curriculum.from_config(cfg)
+    s0, s2, s4 = cur.stage_params[0], cur.stage_params[2], cur.stage_params[4]
+    assert (s0["vehicles_per_km"], s0["pedestrians_per_km"], s0["parked_per_km"], s0["stalled_probability"]) == (0, 0, 0, 0)
+    assert (s2["vehicles_per_km"], s2["pedestrians_per_km"], s2["stalled_probability"]) == (5.0, 5.0, 0.15)
+    assert "jaywalk_per_min" not in s2, "a per-pedestrian rate: fewer pedestrians already cross less"
+    assert s4 == cfg.stage[4], "the full table: the stage is left as it is"
+    # The distance switch holds Stage 4, and with it the full traffic.
+    held = Curriculum.from_config(load_config(DEFAULT_CONFIG.parent / "coral-traffic.toml",
+                                              overrides={"curriculum.distance_schedule": False}))
+    assert held.sim_params(0) == cfg.stage[4]
+    # A stage's own density wins over the scaled table.
+    own = traffic_training_config({"vehicles_per_km": 10.0}, {0: {"vehicles_per_km": 3.0}})
+    from dataclasses import replace
+
+    cur = Curriculum.from_config(replace(own, curriculum=replace(own.curriculum, traffic_scale=[0.0] * 5)))
+    assert cur.stage_params[0]["vehicles_per_km"] == 3.0 and cur.stage_params[1]["vehicles_per_km"] == 0.0
+    for bad in ([0.5] * 4, [0.0, 0.0, 0.5, 1.0, 1.5]):
+        with pytest.raises(ConfigError, match=r"curriculum\.traffic_scale"):
+            load_config(overrides={"curriculum.traffic_scale": bad})

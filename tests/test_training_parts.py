@@ -315,11 +315,29 @@ def test_each_tuned_config_differs_from_its_base_config_in_its_one_key(name: str
     assert [k for k in was if was[k] != tuned[k] and k != "source"] == [key]
 
 
+#: Configs that change the world, not the method: the same config in
+#: traffic (the ``[traffic]`` table and its ramp over the stages).
+WORLDS = [("coral-traffic.toml", "coral.toml")]
+
+
+@pytest.mark.parametrize("name, base", WORLDS)
+def test_a_traffic_config_changes_only_the_traffic(name: str, base: str) -> None:
+    from coral.config import DEFAULT_CONFIG, as_dict
+    from coral.evaluation.autopilot import TRAFFIC_CHECK
+
+    was = _flat(as_dict(load_config(DEFAULT_CONFIG.parent / base)))
+    tuned = _flat(as_dict(load_config(DEFAULT_CONFIG.parent / name)))
+    changed = {k for k in was.keys() | tuned.keys() if was.get(k) != tuned.get(k) and k != "source"}
+    assert changed == {"curriculum.traffic_scale"} | {f"traffic.{k}" for k in TRAFFIC_CHECK}
+    assert load_config(DEFAULT_CONFIG.parent / name).traffic == TRAFFIC_CHECK, "the benchmark's densities"
+
+
 def test_every_tuned_config_is_tested_against_its_base() -> None:
     from coral.config import DEFAULT_CONFIG
 
-    assert {p.name for p in DEFAULT_CONFIG.parent.glob("coral-*.toml")} == {name for name, _, _ in TUNED}
-    for name, base, _ in TUNED:
+    assert {p.name for p in DEFAULT_CONFIG.parent.glob("coral-*.toml")} == {name for name, _, _ in TUNED} | {
+        name for name, _ in WORLDS}
+    for name, base in [(n, b) for n, b, _ in TUNED] + WORLDS:
         assert f'base = "{base}"' in (DEFAULT_CONFIG.parent / name).read_text(), name
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import json
 import math
 import tomllib
 import typing
@@ -36,6 +37,11 @@ class Curriculum:
     budget_steps: int
     reward_schedule: bool
     distance_schedule: bool
+    #: A traffic-density curriculum: per stage, the fraction of the
+    #: ``[traffic]`` table's vehicle, parked, stall and pedestrian densities
+    #: its episodes get (a stage's own density keys win). All 1: every stage
+    #: the table's traffic.
+    traffic_scale: list[float] = field(default_factory=lambda: [1.0] * N_STAGES)
 
 
 @dataclass(frozen=True)
@@ -263,8 +269,16 @@ class Config:
     train: Train
     baselines: Baselines
     vehicle: Vehicle
-    #: The simulator's StageParams of stages 0-4, as TOML tables.
+    #: The simulator's StageParams of stages 0-4, as TOML tables; a stage
+    #: may set its own traffic densities (``vehicles_per_km``,
+    #: ``parked_per_km``, ``stalled_probability``, ``pedestrians_per_km``,
+    #: ``jaywalk_per_min``), overriding :attr:`traffic`'s.
     stage: list[dict[str, Any]] = field(default_factory=list)
+    #: The training env's ``traffic`` table (the simulator's TrafficConfig:
+    #: densities, IDM, pedestrians; checked by the simulator at load).
+    #: Empty: no traffic, the paper's static world. Evaluations set their
+    #: own traffic (the protocol's, not the run's).
+    traffic: dict[str, Any] = field(default_factory=dict)
     source: str = ""
 
     def stage_params(self, k: int) -> dict[str, Any]:
@@ -329,6 +343,9 @@ def _validate(c: Config, src: str) -> None:
     s = c.curriculum.stage_starts
     if len(s) != N_STAGES or s[0] != 0 or any(b <= a for a, b in zip(s, s[1:])) or s[-1] >= c.curriculum.budget_steps:
         raise bad("curriculum.stage_starts", s, f"need {N_STAGES} increasing steps from 0, below budget_steps")
+    ts = c.curriculum.traffic_scale
+    if len(ts) != N_STAGES or not all(0.0 <= v <= 1.0 for v in ts):
+        raise bad("curriculum.traffic_scale", ts, f"need {N_STAGES} fractions in [0, 1], one per stage")
     if len(c.stage) != N_STAGES:
         raise bad("stage", f"{len(c.stage)} tables", f"need {N_STAGES} [[stage]] tables")
     w = c.reward.weights
@@ -382,6 +399,42 @@ def _validate(c: Config, src: str) -> None:
     if c.vehicle.model not in VEHICLE_MODELS:
         raise bad("vehicle.model", c.vehicle.model, f"one of {', '.join(VEHICLE_MODELS)}")
     _validate_baselines(c.baselines, bad)
+    _validate_traffic(c, src)
+
+
+def check_traffic(table: dict[str, Any]) -> None:
+    """Checks an env config's ``traffic`` table with the simulator (names,
+    types, ranges); a ConfigError names the key."""
+    from coral._sim import ParseError, check_config
+
+    try:
+        check_config(json.dumps({"traffic": table}))
+    except ParseError as e:
+        # An unknown key is the simulator's parse error; here it is the config's.
+        raise ConfigError(str(e)) from None
+
+
+def _validate_traffic(c: Config, src: str) -> None:
+    """The simulator checks the traffic table and each stage's densities,
+    so that a bad value fails at load, not minutes into a run when the
+    stage starts."""
+    from coral._sim import ParseError, check_config, default_config
+
+    try:
+        check_traffic(c.traffic)
+    except ConfigError as e:
+        raise ConfigError(f"{src}: [traffic]: {e}") from None
+    for k, st in enumerate(c.stage):
+        own = {key: st[key] for key in STAGE_TRAFFIC_KEYS if key in st}
+        if not own:
+            continue
+        # Only the densities: the stage's distances and criteria are checked
+        # where the env takes the stage, with the loader's defaults.
+        neutral = json.loads(default_config())["stage"]
+        try:
+            check_config(json.dumps({"stage": {**neutral, **own}}))
+        except (ConfigError, ParseError) as e:
+            raise ConfigError(f"{src}: [[stage]] {k}: {e}") from None
 
 
 CURLA_COMBINE = ("multiply", "add")
@@ -430,6 +483,13 @@ def _validate_baselines(b: Baselines, bad: Any) -> None:
 
 
 ACTIVATIONS = {"relu", "tanh", "elu"}
+#: The traffic keys a ``[[stage]]`` table may set for its own episodes
+#: (the simulator's StageParams), overriding ``[traffic]``'s.
+STAGE_TRAFFIC_KEYS = ("vehicles_per_km", "parked_per_km", "stalled_probability", "pedestrians_per_km",
+                      "jaywalk_per_min")
+#: The densities ``curriculum.traffic_scale`` scales (the jaywalking rate
+#: is per pedestrian, so fewer pedestrians already cross less).
+SCALED_TRAFFIC_KEYS = ("vehicles_per_km", "parked_per_km", "stalled_probability", "pedestrians_per_km")
 #: ``ppo.action_dist`` (:mod:`coral.systems.distributions`).
 ACTION_DISTS = ("gaussian", "squashed_gaussian", "beta")
 #: ``ppo.action_space`` (:mod:`coral.envs.actions`).

@@ -77,10 +77,20 @@ pub struct StageParams {
     pub d_max_m: f64,
     pub tolerances: Tolerances,
     pub off_route: OffRouteParams,
-    /// Optional: NPC vehicles per km for this stage's episodes, overriding
-    /// `traffic.vehicles_per_km` (a traffic-density curriculum).
+    /// Optional traffic densities for this stage's episodes, each
+    /// overriding the `traffic` table's key of the same name (a
+    /// traffic-density curriculum, CuRLA's); see
+    /// [`crate::traffic::TrafficConfig::for_stage`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vehicles_per_km: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parked_per_km: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stalled_probability: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pedestrians_per_km: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jaywalk_per_min: Option<f64>,
 }
 
 impl Default for StageParams {
@@ -99,6 +109,10 @@ impl Default for StageParams {
                 immediate_lane_widths: 1.5,
             },
             vehicles_per_km: None,
+            parked_per_km: None,
+            stalled_probability: None,
+            pedestrians_per_km: None,
+            jaywalk_per_min: None,
         }
     }
 }
@@ -141,10 +155,18 @@ impl StageParams {
         if !(o.immediate_lane_widths.is_finite() && o.immediate_lane_widths > 0.0) {
             return Err(SimError::config("stage.off_route.immediate_lane_widths", o.immediate_lane_widths, "must be > 0"));
         }
-        if let Some(v) = self.vehicles_per_km {
-            crate::traffic::check_density("stage.vehicles_per_km", v)?;
-        }
-        Ok(())
+        // Keys left out read as the (valid) defaults, so only the stage's own
+        // values can fail, under their `stage.` names.
+        crate::traffic::TrafficConfig::default().for_stage(self).check_densities("stage")
+    }
+
+    /// Whether the stage sets any traffic density of its own.
+    pub fn sets_traffic(&self) -> bool {
+        self.vehicles_per_km.is_some()
+            || self.parked_per_km.is_some()
+            || self.stalled_probability.is_some()
+            || self.pedestrians_per_km.is_some()
+            || self.jaywalk_per_min.is_some()
     }
 }
 

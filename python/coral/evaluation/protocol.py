@@ -25,7 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from coral._sim import BatchEnv, ConfigError, EpisodeError, World
-from coral.config import DEFAULT_CONFIG, read_tables
+from coral.config import DEFAULT_CONFIG, STAGE_TRAFFIC_KEYS, read_tables
 from coral.common.atomic import atomic_open
 from coral.sim.layout import ACTION_HIGH, ACTION_LOW
 from coral.systems.models import PolicyFn
@@ -47,10 +47,11 @@ ProgressFn = Callable[[int, int], None]
 # -- stages --------------------------------------------------------------------
 
 
+
 def load_stages(path: str | Path | None = None) -> list[dict[str, Any]]:
     """The ``[[stage]]`` tables of a CORAL config (default
     :data:`PAPER_CONFIG`) as StageParams dicts (d_min_m, d_max_m, tolerances,
-    off_route, and a stage's ``vehicles_per_km`` where it sets one), stage 0
+    off_route, and the stage's own traffic densities where it sets them), stage 0
     first; a missing tolerance key becomes None (criterion inactive)."""
     p = Path(path) if path is not None else PAPER_CONFIG
     try:
@@ -72,8 +73,7 @@ def load_stages(path: str | Path | None = None) -> list[dict[str, Any]]:
                   "tolerances": tol, "off_route": dict(st["off_route"])}
         # Only where set, so that evaluations of the static configs keep
         # their recorded stage parameters.
-        if st.get("vehicles_per_km") is not None:
-            params["vehicles_per_km"] = st["vehicles_per_km"]
+        params.update({key: st[key] for key in STAGE_TRAFFIC_KEYS if st.get(key) is not None})
         out.append(params)
     return out
 
@@ -99,10 +99,11 @@ def eval_config(stage: Mapping[str, Any] | None = None, extra: Mapping[str, Any]
             raise ConfigError(f"eval config: {key!r} is set by the evaluation protocol, not by extra config")
     cfg["mode"] = "eval"
     cfg["stage"] = dict(stage) if stage is not None else stage_params(4)
-    per_km = cfg["stage"].get("vehicles_per_km")
-    if per_km is not None and "vehicles_per_km" in (cfg.get("traffic") or {}):
-        raise ConfigError(f"traffic.vehicles_per_km = {cfg['traffic']['vehicles_per_km']!r}: the stage sets its own "
-                          f"vehicles_per_km = {per_km!r}, which overrides it; drop one of the two")
+    for key in STAGE_TRAFFIC_KEYS:
+        own = cfg["stage"].get(key)
+        if own is not None and key in (cfg.get("traffic") or {}):
+            raise ConfigError(f"traffic.{key} = {cfg['traffic'][key]!r}: the stage sets its own "
+                              f"{key} = {own!r}, which overrides it; drop one of the two")
     return cfg
 
 

@@ -160,8 +160,19 @@ def expand(study: Study) -> list[Job]:
 
 
 def _eval_args(spec: str, lst: Any, config: str, out: str) -> tuple[str, ...]:
+    traffic = tuple(a for key, value in _dotted(lst.traffic) for a in ("--traffic", f"{key}={json.dumps(value)}"))
     return ("--maps", spec, "--n", str(lst.n), "--seed", str(lst.seed), "--stage", str(lst.stage), "--config", config,
-            "--envs", str(lst.envs), "--threads", "1", "--out", out, "--quiet")
+            "--envs", str(lst.envs), "--threads", "1", *traffic, "--out", out, "--quiet")
+
+
+def _dotted(table: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """A nested table's leaves as (dotted key, value), sorted by key:
+    ``--traffic idm.time_headway_s=1.2``."""
+    out: list[tuple[str, Any]] = []
+    for key in sorted(table):
+        value = table[key]
+        out += _dotted(value, f"{prefix}{key}.") if isinstance(value, dict) else [(f"{prefix}{key}", value)]
+    return out
 
 
 def toml_value(v: Any) -> str:

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from coral._sim import ConfigError, town_presets
-from coral.config import DEFAULT_CONFIG, load_config
+from coral.config import DEFAULT_CONFIG, check_traffic, load_config
 from coral.evaluation.runs import map_label
 from coral.systems import REGISTRY
 
@@ -61,6 +61,9 @@ class EvalList:
     stage: int
     #: Parallel environments of the evaluation (default: min(n, 16)).
     envs: int
+    #: The episodes' traffic (``coral eval --traffic``, the env config's
+    #: ``traffic`` table); empty: the paper's static world.
+    traffic: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -127,7 +130,7 @@ class Study:
 _TOP = {"name", "map", "seeds", "total_steps", "set", "arm", "eval", "vae", "report"}
 _ARM = {"name", "system", "config", "set", "vae_latent"}
 _EVAL = {"lists", "transfer", "references"}
-_LIST = {"n", "seed", "stage", "envs"}
+_LIST = {"n", "seed", "stage", "envs", "traffic"}
 _TRANSFER = {"arms", "maps", "list"}
 _VAE = {"frames", "seed", "max_epochs"}
 _REPORT = {"per_stage", "cross_town", "factorial", "lidar", "ablation_list"}
@@ -302,7 +305,12 @@ def load_study(path: str | Path) -> Study:
         envs = lr.get("envs", "int", min(n, 16))
         if envs < 1:
             raise lr.error("envs", "must be >= 1")
-        lists.append(EvalList(lname, n, lr.get("seed", "int"), stage, envs))
+        traffic = lr.get("traffic", "table", {})
+        try:
+            check_traffic(traffic)
+        except ConfigError as e:
+            raise lr.error("traffic", str(e)) from None
+        lists.append(EvalList(lname, n, lr.get("seed", "int"), stage, envs, traffic))
     if not lists:
         raise ev.error("lists", "need at least one list ([eval.lists.NAME] with n, seed, stage)")
     list_names = {lst.name for lst in lists}

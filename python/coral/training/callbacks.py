@@ -97,7 +97,12 @@ class CoralCallback(BaseCallback):
         if stage_eval_path(self.run.out, k, when).exists():
             return
         # The policy's observation size, and the run's step limit as timeout.
-        extra = {"lidar": {"n_bins": self.lidar}, "max_steps": self.cfg.train.episode_step_limit}
+        extra: dict[str, Any] = {"lidar": {"n_bins": self.lidar}, "max_steps": self.cfg.train.episode_step_limit}
+        # The traffic the stage trains in (a stage's own densities win over
+        # the run's table, as in training).
+        traffic = {key: v for key, v in self.cfg.traffic.items() if key not in self.cur.stage_params[k]}
+        if traffic:
+            extra["traffic"] = traffic
         n = stage_eval_episodes(self.cfg, self.cur.total_steps)
         if n == 0:
             return

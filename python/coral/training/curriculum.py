@@ -6,7 +6,8 @@ Stages start at fixed global steps (paper: 0, 60k, 150k, 250k, 350k of
 switches hold a schedule at its Stage-4 value for the whole run: the reward
 schedule (weights and every stage-dependent reward constant) and the
 distance schedule (route distances plus the termination tolerances and
-off-route criterion that tighten with them).
+off-route criterion that tighten with them, and a traffic curriculum's
+densities: ``curriculum.traffic_scale``).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from coral._sim import ConfigError
-from coral.config import N_STAGES, Config
+from coral.config import N_STAGES, SCALED_TRAFFIC_KEYS, Config
 
 FINAL_STAGE = N_STAGES - 1
 
@@ -43,7 +44,7 @@ class Curriculum:
         if any(b <= a for a, b in zip(starts, starts[1:])):
             raise ConfigError(f"a budget of {total} steps is too small for {N_STAGES} distinct stages")
         stage2 = (starts[3] - starts[2]) if N_STAGES > 3 else 0
-        stages = tuple(cfg.stage)
+        stages = tuple(scaled_traffic(p, cfg.traffic, f) for p, f in zip(cfg.stage, c.traffic_scale))
         if red_light_end:
             stages = tuple({**p, "tolerances": {**p.get("tolerances", {}), "red_lights": 1}} if cfg.reward.weights[k][4] > 0
                            else p for k, p in enumerate(stages))
@@ -79,3 +80,13 @@ class Curriculum:
         if not self.reward_schedule or self.stage_at(step) != 2 or self.rule_ramp_steps <= 0:
             return 1.0
         return min(1.0, (step - self.starts[2]) / self.rule_ramp_steps)
+
+
+def scaled_traffic(stage: dict[str, Any], traffic: dict[str, Any], fraction: float) -> dict[str, Any]:
+    """``stage`` with ``fraction`` of each of ``traffic``'s scaled densities
+    as its own, where the stage does not set that density itself (a
+    fraction of 1 leaves the stage as it is)."""
+    if fraction == 1.0:
+        return stage
+    own = {k: fraction * float(traffic[k]) for k in SCALED_TRAFFIC_KEYS if k in traffic and k not in stage}
+    return {**stage, **own}

@@ -62,16 +62,21 @@ class RunSpec:
 
 def env_config(cfg: Config, stage: dict[str, Any], system: System | str = "coral") -> dict[str, Any]:
     """The training env's config: the run's step limit, the stage's
-    parameters and what the system needs (LiDAR bins, camera, episode ends)."""
+    parameters, the run's traffic and what the system needs (LiDAR bins,
+    camera, episode ends)."""
     if isinstance(system, str):
         system = get_system(system)
-    return {
+    out = {
         "mode": "train",
         "max_steps": cfg.train.episode_step_limit,
         "lidar": {"n_bins": system.lidar_bins(cfg)},
         "stage": stage,
         **system.model_env(cfg),
     }
+    # Absent when empty, so that a static run's env config is what it was.
+    if cfg.traffic:
+        out["traffic"] = cfg.traffic
+    return out
 
 
 def _config_diff(a: Any, b: Any, prefix: str = "") -> str | None:

@@ -141,7 +141,7 @@ impl Env {
         cfg.validate()?;
         let vehicle = Vehicle::new(cfg.vehicle)?;
         let lidar = Lidar::new(cfg.lidar)?;
-        let traffic = Traffic::new(cfg.traffic, 0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m)?;
+        let traffic = Traffic::new(cfg.traffic.for_stage(&cfg.stage), 0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m)?;
         Ok(Env {
             world,
             vehicle,
@@ -218,7 +218,7 @@ impl Env {
     /// Pedestrians this env's episodes get: the density times the map's
     /// walked sidewalk km.
     pub fn pedestrian_count(&self) -> usize {
-        let density = self.cfg.traffic.pedestrians_per_km;
+        let density = self.traffic.config().pedestrians_per_km;
         if density <= 0.0 {
             return 0;
         }
@@ -230,7 +230,7 @@ impl Env {
     /// NPC vehicles this env's episodes get at the current stage: the
     /// density (the stage's, else the config's) times the map's driving km.
     pub fn vehicle_count(&self) -> usize {
-        let density = self.cfg.stage.vehicles_per_km.unwrap_or(self.cfg.traffic.vehicles_per_km);
+        let density = self.traffic.config().vehicles_per_km;
         if density <= 0.0 {
             return 0;
         }
@@ -248,6 +248,7 @@ impl Env {
     /// (tolerances apply at once; distances at the next sampled episode).
     pub fn set_stage(&mut self, stage: StageParams) -> Result<()> {
         stage.validate()?;
+        self.traffic.set_config(self.cfg.traffic.for_stage(&stage));
         self.cfg.stage = stage;
         Ok(())
     }
@@ -305,7 +306,7 @@ impl Env {
         crate::traffic::route_runs(&episode.route, &mut self.route_runs);
         let counts = AgentCounts { vehicles: self.vehicle_count(), pedestrians: self.pedestrian_count() };
         let fp = self.vehicle.footprint();
-        let tables = Traffic::needs_tables(&self.cfg.traffic, counts).then(|| self.world.traffic_tables(fp.half_length_m, fp.half_width_m));
+        let tables = Traffic::needs_tables(self.traffic.config(), counts).then(|| self.world.traffic_tables(fp.half_length_m, fp.half_width_m));
         self.hits.clear();
         map.lanes_at(&st.position, &mut self.hits);
         let on_route = EgoRoute { route: Some(&episode.route), s_m: self.proj.s, runs: &self.route_runs, light: None };

@@ -756,3 +756,40 @@ fn hitting_a_pedestrian_is_a_pedestrian_collision_and_the_autopilot_stops_before
     assert!(r.env.vehicle().state().speed_mps < 0.05, "waits before the pedestrian");
     assert!((0.5..5.0).contains(&min_gap), "stopped {min_gap} m before it");
 }
+
+#[test]
+fn a_stage_sets_its_own_traffic_densities_until_the_next_stage() {
+    // A traffic curriculum: the table gives 2 vehicles and 5 pedestrians
+    // per km; the stage raises vehicles and adds parked cars and jaywalking,
+    // and the next stage (no overrides) falls back to the table.
+    let w = world(test_maps::straight_road(2000.0, 1), vec![]);
+    let mut cfg = EnvConfig::default();
+    cfg.traffic.vehicles_per_km = 2.0;
+    cfg.traffic.pedestrians_per_km = 5.0;
+    cfg.stage.vehicles_per_km = Some(6.0);
+    cfg.stage.parked_per_km = Some(10.0);
+    cfg.stage.jaywalk_per_min = Some(0.5);
+    cfg.stage.stalled_probability = Some(1.0);
+    let mut env = Env::new(w, cfg.clone()).unwrap();
+    let t = *env.traffic().config();
+    assert_eq!((t.vehicles_per_km, t.parked_per_km, t.jaywalk_per_min, t.stalled_probability), (6.0, 10.0, 0.5, 1.0));
+    assert_eq!(t.pedestrians_per_km, 5.0, "a key the stage leaves out is the table's");
+    let at_stage = env.vehicle_count();
+    assert!(at_stage > 0);
+    env.set_stage(StageParams { vehicles_per_km: None, parked_per_km: None, jaywalk_per_min: None,
+                                stalled_probability: None, ..cfg.stage }).unwrap();
+    assert_eq!(*env.traffic().config(), cfg.traffic, "without overrides the stage runs the table's traffic");
+    assert_eq!(env.vehicle_count() * 3, at_stage, "a third of the density, a third of the vehicles");
+
+    // Bad overrides name the stage's key, whether set at start or later.
+    for (stage, key) in [
+        (StageParams { pedestrians_per_km: Some(-1.0), ..cfg.stage }, "stage.pedestrians_per_km"),
+        (StageParams { stalled_probability: Some(1.5), ..cfg.stage }, "stage.stalled_probability"),
+        (StageParams { parked_per_km: Some(f64::NAN), ..cfg.stage }, "stage.parked_per_km"),
+        (StageParams { jaywalk_per_min: Some(1e6), ..cfg.stage }, "stage.jaywalk_per_min"),
+    ] {
+        let e = env.set_stage(stage).unwrap_err().to_string();
+        assert!(e.contains(key), "{key}: {e}");
+    }
+    assert_eq!(env.traffic().config().pedestrians_per_km, 5.0, "a refused stage changes nothing");
+}

@@ -249,7 +249,7 @@ impl Default for TrafficConfig {
 impl TrafficConfig {
     /// Checks every field; errors name it (`traffic.<field>`) and its value.
     pub fn validate(&self) -> Result<()> {
-        check_density("traffic.vehicles_per_km", self.vehicles_per_km)?;
+        self.check_densities("traffic")?;
         self.idm.validate()?;
         for (f, v) in [("traffic.spawn_clearance_m", self.spawn_clearance_m), ("traffic.ego_clear_ahead_m", self.ego_clear_ahead_m)] {
             if !(v.is_finite() && v >= 0.0) {
@@ -260,22 +260,6 @@ impl TrafficConfig {
             if !(v.is_finite() && v > 0.0) {
                 return Err(SimError::config(f, v, "must be finite and > 0"));
             }
-        }
-        let v = self.parked_per_km;
-        if !(v.is_finite() && (0.0..=MAX_PARKED_PER_KM).contains(&v)) {
-            return Err(SimError::config("traffic.parked_per_km", v, format!("must be in [0, {MAX_PARKED_PER_KM}] vehicles per km of kerb")));
-        }
-        let v = self.stalled_probability;
-        if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
-            return Err(SimError::config("traffic.stalled_probability", v, "must be in [0, 1] (per episode)"));
-        }
-        let v = self.pedestrians_per_km;
-        if !(v.is_finite() && (0.0..=MAX_PEDESTRIANS_PER_KM).contains(&v)) {
-            return Err(SimError::config("traffic.pedestrians_per_km", v, format!("must be in [0, {MAX_PEDESTRIANS_PER_KM}] pedestrians per km of sidewalk")));
-        }
-        let v = self.jaywalk_per_min;
-        if !(v.is_finite() && (0.0..=MAX_JAYWALK_PER_MIN).contains(&v)) {
-            return Err(SimError::config("traffic.jaywalk_per_min", v, format!("must be in [0, {MAX_JAYWALK_PER_MIN}] per pedestrian and minute")));
         }
         let v = self.crossing_gap_s;
         if !(v.is_finite() && v >= 0.0) {
@@ -288,14 +272,39 @@ impl TrafficConfig {
         }
         Ok(())
     }
-}
 
-/// Checks a density value (also a stage's override).
-pub fn check_density(field: &str, v: f64) -> Result<()> {
-    if !(v.is_finite() && (0.0..=MAX_VEHICLES_PER_KM).contains(&v)) {
-        return Err(SimError::config(field, v, format!("must be in [0, {MAX_VEHICLES_PER_KM}] vehicles per km")));
+    /// This config with `stage`'s density overrides in place of its own
+    /// (what that stage's episodes get).
+    pub fn for_stage(&self, stage: &crate::config::StageParams) -> TrafficConfig {
+        TrafficConfig {
+            vehicles_per_km: stage.vehicles_per_km.unwrap_or(self.vehicles_per_km),
+            parked_per_km: stage.parked_per_km.unwrap_or(self.parked_per_km),
+            stalled_probability: stage.stalled_probability.unwrap_or(self.stalled_probability),
+            pedestrians_per_km: stage.pedestrians_per_km.unwrap_or(self.pedestrians_per_km),
+            jaywalk_per_min: stage.jaywalk_per_min.unwrap_or(self.jaywalk_per_min),
+            ..*self
+        }
     }
-    Ok(())
+
+    /// Checks the keys a stage may override; errors name them as
+    /// `<table>.<field>` (`traffic` or `stage`).
+    pub fn check_densities(&self, table: &str) -> Result<()> {
+        // The field's name is formatted only on failure: a stage change
+        // validates in the step loop, which must not allocate.
+        let densities = [
+            ("vehicles_per_km", self.vehicles_per_km, MAX_VEHICLES_PER_KM, "vehicles per km"),
+            ("parked_per_km", self.parked_per_km, MAX_PARKED_PER_KM, "vehicles per km of kerb"),
+            ("stalled_probability", self.stalled_probability, 1.0, "(per episode)"),
+            ("pedestrians_per_km", self.pedestrians_per_km, MAX_PEDESTRIANS_PER_KM, "pedestrians per km of sidewalk"),
+            ("jaywalk_per_min", self.jaywalk_per_min, MAX_JAYWALK_PER_MIN, "per pedestrian and minute"),
+        ];
+        for (key, v, max, unit) in densities {
+            if !(v.is_finite() && (0.0..=max).contains(&v)) {
+                return Err(SimError::config(format!("{table}.{key}"), v, format!("must be in [0, {max}] {unit}")));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// What an agent is; the kind decides the body's shape (a vehicle is an
@@ -696,6 +705,12 @@ impl Traffic {
 
     pub fn config(&self) -> &TrafficConfig {
         &self.cfg
+    }
+
+    /// Replaces the settings the next episodes use (a curriculum stage's
+    /// densities); `cfg` must be valid, as [`Traffic::new`] checks.
+    pub fn set_config(&mut self, cfg: TrafficConfig) {
+        self.cfg = cfg;
     }
 
     pub fn stats(&self) -> TrafficStats {
