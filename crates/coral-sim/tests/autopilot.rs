@@ -8,11 +8,14 @@
 //! on the route in 30 % of episodes, 10 pedestrians per km of sidewalk
 //! crossing at junctions and 0.1 times a minute each mid-block) it must
 //! reach at least 97 % of the same episodes on every built-in and shared
-//! CARLA town, without running a red light (nor, on the built-in towns,
-//! hitting a pedestrian): the benchmark with traffic is solvable. On the
-//! CARLA towns pedestrian hits are counted, not ruled out: Town07 had one
-//! in 200 episodes when this was written (its narrow roads, where a body
-//! can reach past a lane the pedestrian is not on; not yet analysed).
+//! CARLA town, with no collision it caused and no red light run: the
+//! benchmark with traffic is solvable. Who caused a collision is the
+//! simulator's call ([`coral_sim::env::ego_caused`]): a static obstacle or
+//! parked car is always the ego's fault; a moving road user is when the
+//! ego, moving, had left its lane, ran into it from behind or with its
+//! front, or moved across into it. Collisions others caused (an NPC
+//! rear-ending the standing ego) are printed, not ruled out. Every town is
+//! driven and printed before a miss fails the test.
 
 use std::sync::Arc;
 
@@ -103,36 +106,58 @@ fn autopilot_reaches_the_goal_on_every_shared_carla_town() {
     }
 }
 
-/// Goals, collisions, red-light violations of `eps`, printed with every
-/// failure.
-fn pedestrian_hits(eps: &[EpisodeSummary]) -> usize {
-    eps.iter().filter(|e| e.collision_kind == Some(coral_sim::env::CollisionKind::Pedestrian)).count()
+/// What the traffic requirement counts over a town's episodes.
+struct Tally {
+    goals: usize,
+    /// Collisions the ego caused ([`coral_sim::env::ego_caused`]).
+    ego_caused: usize,
+    red_lights_run: u32,
 }
 
-fn tally(town: &str, eps: &[EpisodeSummary]) -> (usize, usize, u32) {
+/// Tallies `eps`, printing the collisions by kind and fault and every
+/// failure.
+fn tally(town: &str, eps: &[EpisodeSummary]) -> Tally {
     use coral_sim::env::CollisionKind;
-    let ok = eps.iter().filter(|e| e.success).count();
-    let collisions = eps.iter().filter(|e| e.collision).count();
-    let kind = |k| eps.iter().filter(|e| e.collision_kind == Some(k)).count();
-    let by_kind = CollisionKind::ALL.map(|k| (k.name(), kind(k)));
-    eprintln!("{town} in traffic: collisions by kind {by_kind:?}");
-    let violations: u32 = eps.iter().map(|e| e.red_violations).sum();
+    let goals = eps.iter().filter(|e| e.success).count();
+    let count = |k, fault: bool| eps.iter().filter(|e| e.collision_kind == Some(k) && e.collision_ego_fault == fault).count();
+    let by_kind = CollisionKind::ALL.map(|k| (k.name(), count(k, true), count(k, false)));
+    let ego_caused = eps.iter().filter(|e| e.collision && e.collision_ego_fault).count();
+    let red_lights_run: u32 = eps.iter().map(|e| e.red_violations).sum();
     for e in eps.iter().filter(|e| !e.success || e.red_violations > 0) {
         eprintln!("{town} in traffic: {e:?}");
     }
-    eprintln!("{town} in traffic: {ok}/{} goals, {collisions} collisions, {violations} red lights run", eps.len());
-    (ok, collisions, violations)
+    eprintln!("{town} in traffic: collisions (kind, ego's fault, other's fault) {by_kind:?}");
+    eprintln!("{town} in traffic: {goals}/{} goals, {ego_caused} collisions caused by the ego, {red_lights_run} red lights run", eps.len());
+    Tally { goals, ego_caused, red_lights_run }
+}
+
+/// The requirement with traffic on one town: >= 97 % of the goals, no
+/// collision the ego caused, no red light run. Returns what it misses
+/// (empty when met), so that every town is driven and printed before the
+/// test fails.
+fn check_in_traffic(town: &str, eps: &[EpisodeSummary]) -> Vec<String> {
+    let t = tally(town, eps);
+    let n = eps.len();
+    let mut missed = Vec::new();
+    if 100 * t.goals < 97 * n {
+        missed.push(format!("{town}: {}/{n} goals in traffic", t.goals));
+    }
+    if t.ego_caused > 0 {
+        missed.push(format!("{town}: {} collisions the ego caused in traffic", t.ego_caused));
+    }
+    if t.red_lights_run > 0 {
+        missed.push(format!("{town}: {} red lights run in traffic", t.red_lights_run));
+    }
+    missed
 }
 
 #[test]
 fn autopilot_reaches_the_goal_in_traffic_on_every_builtin_town() {
+    let mut missed = Vec::new();
     for preset in coral_sim::town::PRESETS {
-        let eps = drive_in(World::town(preset, 0).unwrap(), 200, traffic());
-        let (ok, _, violations) = tally(preset, &eps);
-        assert!(ok >= 194, "{preset}: {ok}/200 goals in traffic");
-        assert_eq!(pedestrian_hits(&eps), 0, "{preset}: the autopilot hit a pedestrian");
-        assert_eq!(violations, 0, "{preset}: red-light violations in traffic");
+        missed.extend(check_in_traffic(preset, &drive_in(World::town(preset, 0).unwrap(), 200, traffic())));
     }
+    assert!(missed.is_empty(), "{missed:#?}");
 }
 
 #[test]
@@ -141,11 +166,10 @@ fn autopilot_reaches_the_goal_in_traffic_on_every_shared_carla_town() {
         eprintln!("SKIPPED: ../shared/maps/carla is absent");
         return;
     };
+    let mut missed = Vec::new();
     for town in ["Town01", "Town02", "Town05", "Town06", "Town07"] {
         let w = World::from_xodr(&dir.join(format!("{town}.xodr")), &Default::default()).unwrap();
-        let eps = drive_in(w, 200, traffic());
-        let (ok, _, violations) = tally(town, &eps);
-        assert!(ok >= 194, "{town}: {ok}/200 goals in traffic");
-        assert_eq!(violations, 0, "{town}: red-light violations in traffic");
+        missed.extend(check_in_traffic(town, &drive_in(w, 200, traffic())));
     }
+    assert!(missed.is_empty(), "{missed:#?}");
 }

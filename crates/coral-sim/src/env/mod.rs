@@ -66,6 +66,10 @@ pub struct EpisodeSummary {
     pub collision: bool,
     /// What was hit, when the episode ended in a collision.
     pub collision_kind: Option<CollisionKind>,
+    /// Whether the ego caused the collision that ended the episode (false
+    /// without one); the rule is [`ego_caused`].
+    #[serde(default)]
+    pub collision_ego_fault: bool,
     pub d0_m: f64,
     pub d_final_m: f64,
     /// 1 - d_final / d0, in [0, 1].
@@ -76,6 +80,44 @@ pub struct EpisodeSummary {
     pub off_route_steps: u32,
     pub red_encounters: u32,
     pub red_violations: u32,
+}
+
+/// Whether the ego caused its contact with the moving road user `other`,
+/// judged in the frame of the ego's lane (`lane_heading_rad`, the route's
+/// heading at the ego): a standing ego never did; a moving one did when it
+/// had left its route's lane (`out_of_lane`: its centre past half the
+/// lane's width; a driver out of its lane answers for what it meets there),
+/// or when the other was in line with it ahead (their bodies overlap
+/// across the lane: the follower keeps the gap), or, side by side, when
+/// the ego moved across the lane towards the other faster than the other
+/// moved towards it. So an NPC rear-ending the ego, cutting in on it or
+/// turning into its side is the NPC's fault, and the ego running into an
+/// agent ahead (its front corner included), or swerving into one beside it,
+/// is the ego's. Hitting a static obstacle or a parked car, which never
+/// move, is always the ego's fault.
+pub fn ego_caused(
+    ego_center: Vec2,
+    ego_vel_mps: Vec2,
+    ego_half_width_m: f64,
+    lane_heading_rad: f64,
+    out_of_lane: bool,
+    other: &crate::traffic::AgentBody,
+) -> bool {
+    if ego_vel_mps.norm() <= 0.1 {
+        return false;
+    }
+    if out_of_lane {
+        return true;
+    }
+    let u = crate::geom::heading_vec(lane_heading_rad);
+    let n = crate::geom::left_normal(&u);
+    let d = other.center - ego_center;
+    let (along, across) = (d.dot(&u), d.dot(&n));
+    if across.abs() < ego_half_width_m + other.half_width_m {
+        return along > 0.0;
+    }
+    let towards = n * across.signum();
+    ego_vel_mps.dot(&towards) > -(other.dir * other.speed_mps).dot(&towards)
 }
 
 /// Light state as the quantity code (0 none, 1 green, 2 yellow, 3 red).
@@ -127,6 +169,7 @@ pub struct Env {
     sum_abs_lateral: f64,
     done: Option<TerminationReason>,
     collision_kind: Option<CollisionKind>,
+    collision_ego_fault: bool,
     /// Other road users.
     traffic: Traffic,
     /// The route's lanes as runs of route distance (for the agent ahead).
@@ -173,6 +216,7 @@ impl Env {
             sum_abs_lateral: 0.0,
             done: None,
             collision_kind: None,
+            collision_ego_fault: false,
             traffic,
             route_runs: Vec::with_capacity(64),
             agent_ahead: None,
@@ -302,6 +346,7 @@ impl Env {
         self.sum_abs_lateral = 0.0;
         self.done = None;
         self.collision_kind = None;
+        self.collision_ego_fault = false;
         crate::traffic::route_runs(&episode.route, &mut self.route_runs);
         let counts = AgentCounts { vehicles: self.vehicle_count(), pedestrians: self.pedestrian_count() };
         let fp = self.vehicle.footprint();
@@ -488,6 +533,21 @@ impl Env {
         } else {
             hits(self.traffic.pedestrian_bodies()).then_some(CollisionKind::Pedestrian)
         };
+        let ego_fault = match collision_kind {
+            None => false,
+            Some(CollisionKind::Static) => true,
+            Some(_) => {
+                let out_of_lane = e_lat.abs() > 0.5 * lane_width;
+                let ego_vel = Vec2::new(st.yaw_rad.cos(), st.yaw_rad.sin()) * st.speed_mps;
+                let lane_heading = st.yaw_rad - heading_error;
+                let mut agents = self.traffic.moving_bodies().iter().chain(self.traffic.pedestrian_bodies());
+                agents.any(|b| {
+                    b.height_m >= self.cfg.collision_min_height_m
+                        && b.overlaps_obb(&me)
+                        && ego_caused(p, ego_vel, fp.half_width_m, lane_heading, out_of_lane, b)
+                })
+            }
+        };
         let collision = collision_kind.is_some();
         let ahead = self.agent_ahead_now(proj.s, fp.half_length_m);
         self.agent_ahead = ahead;
@@ -586,6 +646,7 @@ impl Env {
         self.done = reason;
         if reason == Some(TerminationReason::Collision) {
             self.collision_kind = collision_kind;
+            self.collision_ego_fault = ego_fault;
         }
 
         let a = st.applied;
@@ -656,6 +717,7 @@ impl Env {
             success: reason == TerminationReason::Goal,
             collision: reason == TerminationReason::Collision,
             collision_kind: self.collision_kind,
+            collision_ego_fault: self.collision_ego_fault,
             d0_m: d0,
             d_final_m: self.remaining_m,
             route_completion: if d0 > 0.0 { (1.0 - self.remaining_m / d0).clamp(0.0, 1.0) } else { 1.0 },
@@ -768,6 +830,8 @@ impl Env {
             light,
             agent_ahead: self.agent_ahead,
             zone_wait_m: self.traffic.ego_zone_wait_m(self.proj.s),
+            vehicles: self.traffic.moving_bodies(),
+            pedestrians: self.traffic.pedestrian_bodies(),
         })
     }
 }

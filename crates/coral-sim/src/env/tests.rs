@@ -756,3 +756,35 @@ fn hitting_a_pedestrian_is_a_pedestrian_collision_and_the_autopilot_stops_before
     assert!(r.env.vehicle().state().speed_mps < 0.05, "waits before the pedestrian");
     assert!((0.5..5.0).contains(&min_gap), "stopped {min_gap} m before it");
 }
+
+/// A body of `kind` at `center` heading along `dir` at `speed_mps`.
+fn body(kind: crate::traffic::AgentKind, center: Vec2, dir: Vec2, speed_mps: f64) -> crate::traffic::AgentBody {
+    let (hl, hw) = if kind == crate::traffic::AgentKind::Pedestrian { (0.3, 0.3) } else { (2.3, 1.05) };
+    crate::traffic::AgentBody { kind, center, yaw_rad: dir.y.atan2(dir.x), dir, half_length_m: hl, half_width_m: hw, height_m: 1.5, speed_mps }
+}
+
+#[test]
+fn fault_goes_to_whoever_drives_into_the_other() {
+    use crate::traffic::AgentKind::{Pedestrian, Vehicle};
+    let (x, y) = (Vec2::new(1.0, 0.0), Vec2::new(0.0, 1.0));
+    let ego = Vec2::zeros();
+    // A stopped ego rear-ended: the NPC's fault.
+    assert!(!ego_caused(ego, Vec2::zeros(), 1.05, 0.0, false, &body(Vehicle, Vec2::new(-4.5, 0.0), x, 3.0)));
+    // Even out of its lane, a standing ego hit is not at fault.
+    assert!(!ego_caused(ego, Vec2::zeros(), 1.05, 0.0, true, &body(Vehicle, Vec2::new(-4.5, 0.0), x, 3.0)));
+    // The ego running into a slower or stopped NPC ahead: the ego's.
+    assert!(ego_caused(ego, x * 8.0, 1.05, 0.0, false, &body(Vehicle, Vec2::new(4.5, 0.0), x, 2.0)));
+    assert!(ego_caused(ego, x * 8.0, 1.05, 0.0, false, &body(Vehicle, Vec2::new(4.5, 0.0), x, 0.0)));
+    // A faster NPC from behind into a slow ego in its lane: the NPC's.
+    assert!(!ego_caused(ego, x * 2.0, 1.05, 0.0, false, &body(Vehicle, Vec2::new(-4.5, 0.0), x, 9.0)));
+    // An NPC cutting in from the side into an ego keeping its lane: the NPC's;
+    // the ego swerving into one alongside: the ego's (it closes the gap).
+    assert!(!ego_caused(ego, x * 8.0, 1.05, 0.0, false, &body(Vehicle, Vec2::new(0.5, -2.2), (x * 8.0 + y * 1.0).normalize(), 8.0)));
+    assert!(ego_caused(ego, (x * 8.0 - y * 1.0).normalize() * 8.0, 1.05, 0.0, false, &body(Vehicle, Vec2::new(0.5, -2.2), x, 8.0)));
+    // Out of its lane and moving, the ego answers for what it meets there.
+    assert!(ego_caused(ego, x * 8.0, 1.05, 0.0, true, &body(Vehicle, Vec2::new(-1.0, -2.1), x, 9.0)));
+    // A pedestrian walking into the side of a passing ego: not the ego's; one
+    // ahead on its path: the ego's.
+    assert!(!ego_caused(ego, x * 5.0, 1.05, 0.0, false, &body(Pedestrian, Vec2::new(0.0, 1.4), -y, 1.4)));
+    assert!(ego_caused(ego, x * 5.0, 1.05, 0.0, false, &body(Pedestrian, Vec2::new(2.5, 0.5), y, 1.4)));
+}
