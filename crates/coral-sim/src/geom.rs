@@ -143,7 +143,12 @@ impl Polyline {
 
     /// Point at arc length `s`, clamped to [0, length].
     pub fn point_at(&self, s: f64) -> Vec2 {
-        let i = self.segment_at(s);
+        self.point_on_segment(s, self.segment_at(s))
+    }
+
+    /// [`Polyline::point_at`] with its segment `i = segment_at(s)` known.
+    #[inline]
+    pub fn point_on_segment(&self, s: f64, i: usize) -> Vec2 {
         let (a, b) = (self.points[i], self.points[i + 1]);
         let len = self.cum[i + 1] - self.cum[i];
         let u = ((s - self.cum[i]) / len).clamp(0.0, 1.0);
@@ -152,7 +157,12 @@ impl Polyline {
 
     /// Heading (radians) of the segment at arc length `s`.
     pub fn heading_at(&self, s: f64) -> f64 {
-        let i = self.segment_at(s);
+        self.segment_heading(self.segment_at(s))
+    }
+
+    /// Heading (radians) of segment `i`.
+    #[inline]
+    pub fn segment_heading(&self, i: usize) -> f64 {
         let d = self.points[i + 1] - self.points[i];
         d.y.atan2(d.x)
     }
@@ -197,14 +207,24 @@ impl Polyline {
         let n = self.points.len() - 1;
         let hi = hi.min(n).max(1);
         let lo = lo.min(hi - 1);
-        let mut best = self.project_on_segment(p, lo);
+        // The scan compares squared distances only; the one winner gets
+        // its lateral coordinate (a square root) after. Same arithmetic as
+        // `project_on_segment`, so the same segment and bits.
+        let dist2 = |i: usize| {
+            let a = self.points[i];
+            let len = self.cum[i + 1] - self.cum[i];
+            let d = (self.points[i + 1] - a) / len;
+            let u = (p - a).dot(&d).clamp(0.0, len);
+            (p - (a + d * u)).norm_squared()
+        };
+        let (mut best, mut best_d2) = (lo, dist2(lo));
         for i in lo + 1..hi {
-            let q = self.project_on_segment(p, i);
-            if q.dist2 < best.dist2 {
-                best = q;
+            let d2 = dist2(i);
+            if d2 < best_d2 {
+                (best, best_d2) = (i, d2);
             }
         }
-        best
+        self.project_on_segment(p, best)
     }
 
     /// Polyline offset laterally by `offset(s)` (left positive) at every vertex,

@@ -273,8 +273,24 @@ impl Lidar {
             if a.height_m < min_h {
                 continue;
             }
+            // Two exact culls before the bounding-circle test: hl + hw is at
+            // least the circle's radius (so a centre beyond `range + hl +
+            // hw` fails the test below without its hypot), and a body
+            // outside the view's box (the one the scene is queried with;
+            // behind a 180-degree sensor, say) meets no ray.
+            let d2 = (a.center - sensor).norm_squared();
+            let loose = a.half_length_m + a.half_width_m;
+            let far = range + loose;
+            if d2 >= far * far
+                || a.center.x + loose < lo.x
+                || a.center.x - loose > hi.x
+                || a.center.y + loose < lo.y
+                || a.center.y - loose > hi.y
+            {
+                continue;
+            }
             let reach = range + a.half_length_m.hypot(a.half_width_m);
-            if (a.center - sensor).norm_squared() >= reach * reach {
+            if d2 >= reach * reach {
                 continue;
             }
             let g = a.geom();

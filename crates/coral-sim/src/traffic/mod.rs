@@ -453,6 +453,9 @@ struct Npc {
     stall_s: f64,
     /// Centreline segment of `s` on path[0] (usize::MAX: unknown).
     seg: usize,
+    /// (path[0], seg) that `dir` and `yaw` were computed for: they depend
+    /// on the segment alone, and the atan2 is worth sparing.
+    pose_seg: (LaneId, usize),
 }
 
 impl Npc {
@@ -474,6 +477,7 @@ impl Npc {
             stopped_s: 0.0,
             stall_s: 0.0,
             seg: usize::MAX,
+            pose_seg: (0, usize::MAX),
         }
     }
 
@@ -650,6 +654,18 @@ pub struct Traffic {
     gap: Vec<GapVehicle>,
     /// Scratch: lanes under a pedestrian.
     ped_hits: Vec<LaneHit>,
+    /// Lanes under each pedestrian on a road and under its preview point,
+    /// as of the last step (pedestrian index, hit), in the order
+    /// pedestrian, point, `Map::lanes_at`: the ego's pedestrian ahead and
+    /// the NPCs' leaders both read them.
+    ped_road_hits: Vec<(u32, LaneHit)>,
+    /// Per map lane: index of its first entry in the sorted `occ` (u32::MAX:
+    /// none), set for the leader search and cleared after it.
+    lane_first_occ: Vec<u32>,
+    /// Per pedestrian: the heading bits its body's yaw was computed for.
+    ped_yaw: Vec<(u64, u64, f64)>,
+    /// Radius of the NPC body's corners about its centre, m.
+    body_radius_m: f64,
     /// The nearest pedestrian on (or stepping onto) the ego's route ahead:
     /// bumper gap (m) and speed along the route (0), as of the last step.
     ped_ahead: Option<(f64, f64)>,
@@ -690,6 +706,10 @@ impl Traffic {
             n_vehicle_bodies: 0,
             gap: Vec::new(),
             ped_hits: Vec::new(),
+            ped_road_hits: Vec::new(),
+            lane_first_occ: Vec::new(),
+            ped_yaw: Vec::new(),
+            body_radius_m: half_length_m.hypot(half_width_m),
             ped_ahead: None,
         })
     }
@@ -767,6 +787,7 @@ impl Traffic {
         self.n_parked = 0;
         self.n_vehicle_bodies = 0;
         self.ped_ahead = None;
+        self.ped_road_hits.clear();
         self.ego_n_granted = 0;
         self.ego_n_occupied = 0;
         self.ego_request_step = u32::MAX;
@@ -821,35 +842,48 @@ impl Traffic {
             let n = self.npcs.len();
             self.gap.reserve((n + 1).saturating_sub(self.gap.capacity()));
             self.ped_hits.reserve(16usize.saturating_sub(self.ped_hits.capacity()));
+            let cap = 2 * 16 * self.peds.peds.len();
+            self.ped_road_hits.reserve(cap.saturating_sub(self.ped_road_hits.capacity()));
+            self.ped_yaw.reserve(self.peds.peds.len().saturating_sub(self.ped_yaw.capacity()));
             // Each pedestrian on a crossing: two points, a few lanes each.
             let cap = 2 * n + 16 + 8 * self.peds.peds.len();
             self.occ.reserve(cap.saturating_sub(self.occ.capacity()));
             self.bodies.reserve((self.n_parked + n + self.peds.peds.len()).saturating_sub(self.bodies.capacity()));
         }
+        self.ped_road_hits.clear();
         if !self.peds.peds.is_empty() {
-            self.ped_ahead = self.find_pedestrian_ahead(map, tables.walk(map), ego, route);
+            self.find_pedestrian_road_hits(map, tables.walk(map));
+            self.ped_ahead = self.find_pedestrian_ahead(ego, route);
         }
+        self.lane_first_occ.clear();
+        self.lane_first_occ.resize(map.lanes().len(), u32::MAX);
         self.tables = Some(tables);
         self.write_bodies();
     }
 
-    /// See [`Traffic::pedestrian_ahead`].
-    fn find_pedestrian_ahead(&mut self, map: &Map, walk: &WalkTable, ego: &EgoState<'_>, route: &EgoRoute<'_>) -> Option<(f64, f64)> {
-        let mut best: Option<(f64, f64)> = None;
-        for ped in &self.peds.peds {
+    /// Fills [`Traffic::ped_road_hits`] from where the pedestrians are now.
+    fn find_pedestrian_road_hits(&mut self, map: &Map, walk: &WalkTable) {
+        self.ped_road_hits.clear();
+        for (j, ped) in self.peds.peds.iter().enumerate() {
             let Some(preview) = ped.on_road(walk) else { continue };
             for q in [ped.pos, preview] {
                 self.ped_hits.clear();
                 map.lanes_at(&q, &mut self.ped_hits);
-                for h in &self.ped_hits {
-                    for r in route.runs.iter().filter(|r| r.lane == h.lane && h.s >= r.s0_m && h.s <= r.s1_m) {
-                        let d = r.d0_m + (h.s - r.s0_m) - route.s_m;
-                        if d > 0.0 {
-                            let gap = d - ego.half_length_m - PEDESTRIAN_RADIUS_M;
-                            if best.is_none_or(|b| gap < b.0) {
-                                best = Some((gap, 0.0));
-                            }
-                        }
+                self.ped_road_hits.extend(self.ped_hits.iter().map(|h| (j as u32, *h)));
+            }
+        }
+    }
+
+    /// See [`Traffic::pedestrian_ahead`]; from [`Traffic::ped_road_hits`].
+    fn find_pedestrian_ahead(&self, ego: &EgoState<'_>, route: &EgoRoute<'_>) -> Option<(f64, f64)> {
+        let mut best: Option<(f64, f64)> = None;
+        for (_, h) in &self.ped_road_hits {
+            for r in route.runs.iter().filter(|r| r.lane == h.lane && h.s >= r.s0_m && h.s <= r.s1_m) {
+                let d = r.d0_m + (h.s - r.s0_m) - route.s_m;
+                if d > 0.0 {
+                    let gap = d - ego.half_length_m - PEDESTRIAN_RADIUS_M;
+                    if best.is_none_or(|b| gap < b.0) {
+                        best = Some((gap, 0.0));
                     }
                 }
             }
@@ -1020,6 +1054,7 @@ impl Traffic {
         n.stopped_s = 0.0;
         n.stall_s = 0.0;
         n.seg = usize::MAX;
+        n.pose_seg = (0, usize::MAX);
         self.extend_path(map, i);
         self.update_pose(map, i);
     }
@@ -1092,8 +1127,11 @@ impl Traffic {
         let len = cum[n.seg + 1] - cum[n.seg];
         let u = ((n.s - cum[n.seg]) / len).clamp(0.0, 1.0);
         n.pos = a + (b - a) * u;
-        n.dir = (b - a) / len;
-        n.yaw = n.dir.y.atan2(n.dir.x);
+        if n.pose_seg != (n.path[0], n.seg) {
+            n.pose_seg = (n.path[0], n.seg);
+            n.dir = (b - a) / len;
+            n.yaw = n.dir.y.atan2(n.dir.x);
+        }
     }
 
     /// Whether NPC `i` moving `ds` m along its lane would bring its body
@@ -1102,7 +1140,7 @@ impl Traffic {
         let n = &self.npcs[i];
         let (hl, hw) = (self.half_length_m, self.half_width_m);
         let r = PEDESTRIAN_RADIUS_M + pedestrian::BODY_CLEAR_M;
-        let reach = hl.hypot(hw) + r + ds;
+        let reach = self.body_radius_m + r + ds;
         let now = Obb { center: n.pos, dir: n.dir, half_length_m: hl, half_width_m: hw };
         let mut next: Option<Obb> = None;
         for ped in &self.peds.peds {
@@ -1266,11 +1304,17 @@ impl Traffic {
             });
         }
         self.n_vehicle_bodies = self.bodies.len();
-        for p in &self.peds.peds {
+        self.ped_yaw.resize(self.peds.peds.len(), (u64::MAX, u64::MAX, 0.0));
+        for (p, cache) in self.peds.peds.iter().zip(&mut self.ped_yaw) {
+            // Bits, not values: atan2 tells -0.0 from 0.0.
+            let key = (p.heading.x.to_bits(), p.heading.y.to_bits());
+            if (cache.0, cache.1) != key {
+                *cache = (key.0, key.1, p.heading.y.atan2(p.heading.x));
+            }
             self.bodies.push(AgentBody {
                 kind: AgentKind::Pedestrian,
                 center: p.pos,
-                yaw_rad: p.heading.y.atan2(p.heading.x),
+                yaw_rad: cache.2,
                 dir: p.heading,
                 half_length_m: PEDESTRIAN_RADIUS_M,
                 half_width_m: PEDESTRIAN_RADIUS_M,
@@ -1314,7 +1358,8 @@ impl Traffic {
             }
             let pp = PedParams { jaywalk_per_min: self.cfg.jaywalk_per_min, crossing_gap_s: self.cfg.crossing_gap_s };
             self.peds.step(map, tables.walk(map), &mut self.ped_rng, &pp, dt_s, time_s, light_offsets_s, &self.gap);
-            self.ped_ahead = self.find_pedestrian_ahead(map, tables.walk(map), ego, route);
+            self.find_pedestrian_road_hits(map, tables.walk(map));
+            self.ped_ahead = self.find_pedestrian_ahead(ego, route);
         }
 
         // Who is where: every NPC centre (and its rear over the previous
@@ -1341,23 +1386,19 @@ impl Traffic {
         // A pedestrian on a crossing: a stopped agent on every driving lane
         // under it and under the point it steps to next.
         let first_ped = self.npcs.len() as u32;
-        let walk = tables.walk(map);
-        for (j, ped) in self.peds.peds.iter().enumerate() {
-            let Some(preview) = ped.on_road(walk) else { continue };
-            for q in [ped.pos, preview] {
-                self.ped_hits.clear();
-                map.lanes_at(&q, &mut self.ped_hits);
-                for h in &self.ped_hits {
-                    if map.lane(h.lane).kind != LaneType::Driving {
-                        continue;
-                    }
-                    let key = occ_key(h.lane, h.s);
-                    let half = PEDESTRIAN_RADIUS_M + PED_CLEAR_M;
-                    self.occ.push(Occ { key, lane: h.lane, s: h.s, agent: first_ped + j as u32, half_length_m: half, v: 0.0 });
-                }
+        for &(j, h) in &self.ped_road_hits {
+            if map.lane(h.lane).kind != LaneType::Driving {
+                continue;
             }
+            let key = occ_key(h.lane, h.s);
+            let half = PEDESTRIAN_RADIUS_M + PED_CLEAR_M;
+            self.occ.push(Occ { key, lane: h.lane, s: h.s, agent: first_ped + j, half_length_m: half, v: 0.0 });
         }
         self.occ.sort_unstable_by_key(|o| (o.key, o.agent));
+        // Backwards, so that each lane keeps its first entry.
+        for (k, o) in self.occ.iter().enumerate().rev() {
+            self.lane_first_occ[o.lane as usize] = k as u32;
+        }
 
         let ego_corners = Obb::new(ego.center, ego.yaw_rad, ego.half_length_m, ego.half_width_m).corners();
         // The ego's speed, as a leader seen by its corners (its direction
@@ -1390,7 +1431,10 @@ impl Traffic {
                     break;
                 }
                 let lane = n.path[k];
-                let lo = self.occ.partition_point(|o| o.lane < lane);
+                let lo = match self.lane_first_occ[lane as usize] {
+                    u32::MAX => self.occ.len(),
+                    k => k as usize,
+                };
                 for o in self.occ[lo..].iter().take_while(|o| o.lane == lane) {
                     if o.agent == i as u32 || (k == 0 && o.s <= n.s) {
                         continue;
@@ -1512,6 +1556,9 @@ impl Traffic {
                 self.npcs[i].request_step = u32::MAX;
             }
             self.plans[i] = plan;
+        }
+        for o in &self.occ {
+            self.lane_first_occ[o.lane as usize] = u32::MAX;
         }
         self.ego_request(map, zones, ego, route);
 

@@ -376,7 +376,19 @@ pub(crate) struct Pedestrian {
     /// Unit heading of the walk.
     pub(crate) heading: Vec2,
     wait_s: f64,
+    /// The last lane heading [`pose_on_lane`] worked out and its key
+    /// ([`pose_key`]): a walk stays on one segment for many steps, and the
+    /// heading's atan2, cos and sin are then the same numbers.
+    pose_cache: (u64, Vec2),
 }
+
+/// Walk lane `lane`, centreline segment `seg`, direction `dir`.
+#[inline]
+fn pose_key(lane: u32, seg: usize, dir: f64) -> u64 {
+    ((lane as u64) << 32) | ((seg as u64) << 1) | (dir < 0.0) as u64
+}
+
+const NO_POSE: (u64, Vec2) = (u64::MAX, Vec2::new(0.0, 0.0));
 
 impl Pedestrian {
     /// Whether it is on (or about to step onto) a road, and the preview
@@ -398,7 +410,7 @@ impl Pedestrian {
     pub(crate) fn crossing(a: Vec2, b: Vec2, speed_mps: f64) -> Pedestrian {
         let heading = (b - a).normalize();
         let mode = Mode::Straight { a, b, u: 0.0, to_lane: 0, to_s: 0.0, to_dir: 1.0, on_road: true };
-        Pedestrian { mode, lane: 0, s: 0.0, dir: 1.0, speed_mps, pos: a, heading, wait_s: 0.0 }
+        Pedestrian { mode, lane: 0, s: 0.0, dir: 1.0, speed_mps, pos: a, heading, wait_s: 0.0, pose_cache: NO_POSE }
     }
 }
 
@@ -430,6 +442,14 @@ pub(crate) struct PedParams {
 fn steps_into(vehicles: &[GapVehicle], from: Vec2, to: Vec2) -> bool {
     let r = PEDESTRIAN_RADIUS_M + BODY_CLEAR_M;
     vehicles.iter().any(|v| {
+        // Farther from the centre than the box's corners reach (hl + hw
+        // bounds their radius; the metre covers rounding): `to` is out of
+        // `r` of the body, and most vehicles are, so the two box distances
+        // are spared.
+        let far = v.body.half_length_m + v.body.half_width_m + r + 1.0;
+        if (to - v.body.center).norm_squared() > far * far {
+            return false;
+        }
         let d2 = v.body.distance2_to(to);
         d2 <= r * r && d2 < v.body.distance2_to(from)
     })
@@ -466,7 +486,7 @@ impl Pedestrians {
                     continue;
                 }
                 let mut ped =
-                    Pedestrian { mode: Mode::Walk, lane: k, s, dir, speed_mps: speed, pos: p, heading: Vec2::x(), wait_s: 0.0 };
+                    Pedestrian { mode: Mode::Walk, lane: k, s, dir, speed_mps: speed, pos: p, heading: Vec2::x(), wait_s: 0.0, pose_cache: NO_POSE };
                 pose_on_lane(map, walk, &mut ped);
                 self.peds.push(ped);
                 break;
@@ -600,9 +620,14 @@ fn enter_from_end(map: &Map, walk: &WalkTable, end: u32) -> (u32, f64, f64) {
 
 fn pose_on_lane(map: &Map, walk: &WalkTable, ped: &mut Pedestrian) {
     let c = &map.lane(walk.lanes[ped.lane as usize]).centerline;
-    ped.pos = c.point_at(ped.s);
-    let h = c.heading_at(ped.s);
-    ped.heading = Vec2::new(h.cos(), h.sin()) * ped.dir;
+    let seg = c.segment_at(ped.s);
+    ped.pos = c.point_on_segment(ped.s, seg);
+    let key = pose_key(ped.lane, seg, ped.dir);
+    if ped.pose_cache.0 != key {
+        let h = c.segment_heading(seg);
+        ped.pose_cache = (key, Vec2::new(h.cos(), h.sin()) * ped.dir);
+    }
+    ped.heading = ped.pose_cache.1;
 }
 
 /// The mid-block crossing from where `ped` walks: straight across the road
