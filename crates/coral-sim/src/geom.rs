@@ -141,6 +141,20 @@ impl Polyline {
         i.saturating_sub(1).min(n - 1)
     }
 
+    /// [`Polyline::segment_at`] for an `s` that is likely still on segment
+    /// `hint` (a walker's last one): checked first, the binary search only
+    /// when it misses. Same index in every case.
+    #[inline]
+    pub fn segment_near(&self, s: f64, hint: usize) -> usize {
+        let n = self.points.len() - 1;
+        // segment_at's answer is the last i < n with cum[i] <= s (0 below
+        // the start); a hint that satisfies that is it.
+        if hint < n && self.cum[hint] <= s && (hint + 1 == n || s < self.cum[hint + 1]) {
+            return hint;
+        }
+        self.segment_at(s)
+    }
+
     /// Point at arc length `s`, clamped to [0, length].
     pub fn point_at(&self, s: f64) -> Vec2 {
         self.point_on_segment(s, self.segment_at(s))

@@ -376,6 +376,23 @@ impl Map {
         }
     }
 
+    /// [`Map::lanes_at`] for driving lanes only (the same hits, in the same
+    /// order, less the others): a point's sidewalks are not tested.
+    pub fn driving_lanes_at(&self, p: &Vec2, out: &mut Vec<LaneHit>) {
+        for e in self.grid.candidates(p) {
+            if e.segment == Entry::JUNCTION {
+                continue;
+            }
+            let lane = &self.lanes[e.lane as usize];
+            if lane.kind != LaneType::Driving || out.iter().any(|h| h.lane == e.lane) {
+                continue;
+            }
+            if let Some((s, t)) = lane.segment_contains(p, e.segment as usize) {
+                out.push(LaneHit { lane: e.lane, s, t });
+            }
+        }
+    }
+
     /// Whether `p` lies inside a junction's outline.
     pub fn junction_at(&self, p: &Vec2) -> Option<u32> {
         self.grid.candidates(p).iter().find_map(|e| {

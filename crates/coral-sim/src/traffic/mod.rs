@@ -390,6 +390,8 @@ pub struct TrafficTables {
     pub conflicts: ConflictTable,
     pub spawn: SpawnTable,
     pub parking: ParkingTable,
+    /// Per map lane: the box of its centreline's points (min, max), m.
+    pub lane_bounds: Vec<(Vec2, Vec2)>,
     /// Built on first use: only pedestrians need it, and its pairwise
     /// search costs up to a second on a CARLA town.
     walk: std::sync::OnceLock<WalkTable>,
@@ -400,7 +402,15 @@ impl TrafficTables {
         let conflicts = ConflictTable::build(map, half_length_m, half_width_m);
         let spawn = SpawnTable::build(map, half_length_m);
         let parking = ParkingTable::build(map, scene, half_length_m, half_width_m);
-        TrafficTables { conflicts, spawn, parking, walk: std::sync::OnceLock::new() }
+        let lane_bounds = map
+            .lanes()
+            .iter()
+            .map(|l| {
+                let pts = l.centerline.points();
+                pts.iter().fold((pts[0], pts[0]), |(lo, hi), p| (lo.inf(p), hi.sup(p)))
+            })
+            .collect();
+        TrafficTables { conflicts, spawn, parking, lane_bounds, walk: std::sync::OnceLock::new() }
     }
 
     /// The walk graph of `map` (the map these tables were built for).
@@ -654,10 +664,11 @@ pub struct Traffic {
     gap: Vec<GapVehicle>,
     /// Scratch: lanes under a pedestrian.
     ped_hits: Vec<LaneHit>,
-    /// Lanes under each pedestrian on a road and under its preview point,
-    /// as of the last step (pedestrian index, hit), in the order
-    /// pedestrian, point, `Map::lanes_at`: the ego's pedestrian ahead and
-    /// the NPCs' leaders both read them.
+    /// Driving lanes under each pedestrian on a road and under its preview
+    /// point, as of the last step (pedestrian index, hit), in the order
+    /// pedestrian, point, `Map::lanes_at`: the ego's pedestrian ahead (its
+    /// route runs only over driving lanes, the planner's rule) and the
+    /// NPCs' leaders both read them.
     ped_road_hits: Vec<(u32, LaneHit)>,
     /// Per map lane: index of its first entry in the sorted `occ` (u32::MAX:
     /// none), set for the leader search and cleared after it.
@@ -868,7 +879,7 @@ impl Traffic {
             let Some(preview) = ped.on_road(walk) else { continue };
             for q in [ped.pos, preview] {
                 self.ped_hits.clear();
-                map.lanes_at(&q, &mut self.ped_hits);
+                map.driving_lanes_at(&q, &mut self.ped_hits);
                 self.ped_road_hits.extend(self.ped_hits.iter().map(|h| (j as u32, *h)));
             }
         }
@@ -1387,9 +1398,6 @@ impl Traffic {
         // under it and under the point it steps to next.
         let first_ped = self.npcs.len() as u32;
         for &(j, h) in &self.ped_road_hits {
-            if map.lane(h.lane).kind != LaneType::Driving {
-                continue;
-            }
             let key = occ_key(h.lane, h.s);
             let half = PEDESTRIAN_RADIUS_M + PED_CLEAR_M;
             self.occ.push(Occ { key, lane: h.lane, s: h.s, agent: first_ped + j, half_length_m: half, v: 0.0 });
@@ -1462,7 +1470,16 @@ impl Traffic {
                 for k in 0..n.path_len.min(2) {
                     let base = n.path_start[k] - n.s;
                     let lane = map.lane(n.path[k]);
+                    let (lo, hi) = tables.lane_bounds[n.path[k] as usize];
+                    // A corner this far outside the box of the centreline's
+                    // points is farther than that from the line itself (the
+                    // metre covers rounding), so its projection would fail
+                    // the `t` test below.
+                    let far = self.half_width_m + EGO_BODY_MARGIN_M + 1.0;
                     for c in &ego_corners {
+                        if c.x < lo.x - far || c.x > hi.x + far || c.y < lo.y - far || c.y > hi.y + far {
+                            continue;
+                        }
                         let pr = lane.centerline.project(c);
                         if pr.s <= 0.0 || pr.s >= lane.length() || pr.t.abs() > self.half_width_m + EGO_BODY_MARGIN_M {
                             continue;

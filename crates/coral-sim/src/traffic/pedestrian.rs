@@ -376,19 +376,23 @@ pub(crate) struct Pedestrian {
     /// Unit heading of the walk.
     pub(crate) heading: Vec2,
     wait_s: f64,
-    /// The last lane heading [`pose_on_lane`] worked out and its key
-    /// ([`pose_key`]): a walk stays on one segment for many steps, and the
-    /// heading's atan2, cos and sin are then the same numbers.
-    pose_cache: (u64, Vec2),
+    /// Where [`pose_on_lane`] last found it: a walk stays on one segment
+    /// for many steps, and the segment's search and the heading's atan2,
+    /// cos and sin then give the same numbers again.
+    pose_cache: PoseCache,
 }
 
-/// Walk lane `lane`, centreline segment `seg`, direction `dir`.
-#[inline]
-fn pose_key(lane: u32, seg: usize, dir: f64) -> u64 {
-    ((lane as u64) << 32) | ((seg as u64) << 1) | (dir < 0.0) as u64
+/// Walk lane, centreline segment and direction (negative: `dir < 0`) of
+/// a heading.
+#[derive(Debug, Clone, Copy)]
+struct PoseCache {
+    lane: u32,
+    seg: usize,
+    neg: bool,
+    heading: Vec2,
 }
 
-const NO_POSE: (u64, Vec2) = (u64::MAX, Vec2::new(0.0, 0.0));
+const NO_POSE: PoseCache = PoseCache { lane: u32::MAX, seg: usize::MAX, neg: false, heading: Vec2::new(0.0, 0.0) };
 
 impl Pedestrian {
     /// Whether it is on (or about to step onto) a road, and the preview
@@ -620,14 +624,15 @@ fn enter_from_end(map: &Map, walk: &WalkTable, end: u32) -> (u32, f64, f64) {
 
 fn pose_on_lane(map: &Map, walk: &WalkTable, ped: &mut Pedestrian) {
     let c = &map.lane(walk.lanes[ped.lane as usize]).centerline;
-    let seg = c.segment_at(ped.s);
+    let pc = ped.pose_cache;
+    let seg = if pc.lane == ped.lane { c.segment_near(ped.s, pc.seg) } else { c.segment_at(ped.s) };
     ped.pos = c.point_on_segment(ped.s, seg);
-    let key = pose_key(ped.lane, seg, ped.dir);
-    if ped.pose_cache.0 != key {
+    let neg = ped.dir < 0.0;
+    if (pc.lane, pc.seg, pc.neg) != (ped.lane, seg, neg) {
         let h = c.segment_heading(seg);
-        ped.pose_cache = (key, Vec2::new(h.cos(), h.sin()) * ped.dir);
+        ped.pose_cache = PoseCache { lane: ped.lane, seg, neg, heading: Vec2::new(h.cos(), h.sin()) * ped.dir };
     }
-    ped.heading = ped.pose_cache.1;
+    ped.heading = ped.pose_cache.heading;
 }
 
 /// The mid-block crossing from where `ped` walks: straight across the road
