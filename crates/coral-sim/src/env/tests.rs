@@ -792,6 +792,7 @@ fn a_stage_sets_its_own_traffic_densities_until_the_next_stage() {
         assert!(e.contains(key), "{key}: {e}");
     }
     assert_eq!(env.traffic().config().pedestrians_per_km, 5.0, "a refused stage changes nothing");
+}
 
 /// A body of `kind` at `center` heading along `dir` at `speed_mps`.
 fn body(kind: crate::traffic::AgentKind, center: Vec2, dir: Vec2, speed_mps: f64) -> crate::traffic::AgentBody {

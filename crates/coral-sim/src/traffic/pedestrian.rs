@@ -376,7 +376,23 @@ pub(crate) struct Pedestrian {
     /// Unit heading of the walk.
     pub(crate) heading: Vec2,
     wait_s: f64,
+    /// Where [`pose_on_lane`] last found it: a walk stays on one segment
+    /// for many steps, and the segment's search and the heading's atan2,
+    /// cos and sin then give the same numbers again.
+    pose_cache: PoseCache,
 }
+
+/// Walk lane, centreline segment and direction (negative: `dir < 0`) of
+/// a heading.
+#[derive(Debug, Clone, Copy)]
+struct PoseCache {
+    lane: u32,
+    seg: usize,
+    neg: bool,
+    heading: Vec2,
+}
+
+const NO_POSE: PoseCache = PoseCache { lane: u32::MAX, seg: usize::MAX, neg: false, heading: Vec2::new(0.0, 0.0) };
 
 impl Pedestrian {
     /// Whether it is on (or about to step onto) a road, and the preview
@@ -398,7 +414,7 @@ impl Pedestrian {
     pub(crate) fn crossing(a: Vec2, b: Vec2, speed_mps: f64) -> Pedestrian {
         let heading = (b - a).normalize();
         let mode = Mode::Straight { a, b, u: 0.0, to_lane: 0, to_s: 0.0, to_dir: 1.0, on_road: true };
-        Pedestrian { mode, lane: 0, s: 0.0, dir: 1.0, speed_mps, pos: a, heading, wait_s: 0.0 }
+        Pedestrian { mode, lane: 0, s: 0.0, dir: 1.0, speed_mps, pos: a, heading, wait_s: 0.0, pose_cache: NO_POSE }
     }
 }
 
@@ -430,6 +446,14 @@ pub(crate) struct PedParams {
 fn steps_into(vehicles: &[GapVehicle], from: Vec2, to: Vec2) -> bool {
     let r = PEDESTRIAN_RADIUS_M + BODY_CLEAR_M;
     vehicles.iter().any(|v| {
+        // Farther from the centre than the box's corners reach (hl + hw
+        // bounds their radius; the metre covers rounding): `to` is out of
+        // `r` of the body, and most vehicles are, so the two box distances
+        // are spared.
+        let far = v.body.half_length_m + v.body.half_width_m + r + 1.0;
+        if (to - v.body.center).norm_squared() > far * far {
+            return false;
+        }
         let d2 = v.body.distance2_to(to);
         d2 <= r * r && d2 < v.body.distance2_to(from)
     })
@@ -466,7 +490,7 @@ impl Pedestrians {
                     continue;
                 }
                 let mut ped =
-                    Pedestrian { mode: Mode::Walk, lane: k, s, dir, speed_mps: speed, pos: p, heading: Vec2::x(), wait_s: 0.0 };
+                    Pedestrian { mode: Mode::Walk, lane: k, s, dir, speed_mps: speed, pos: p, heading: Vec2::x(), wait_s: 0.0, pose_cache: NO_POSE };
                 pose_on_lane(map, walk, &mut ped);
                 self.peds.push(ped);
                 break;
@@ -600,9 +624,15 @@ fn enter_from_end(map: &Map, walk: &WalkTable, end: u32) -> (u32, f64, f64) {
 
 fn pose_on_lane(map: &Map, walk: &WalkTable, ped: &mut Pedestrian) {
     let c = &map.lane(walk.lanes[ped.lane as usize]).centerline;
-    ped.pos = c.point_at(ped.s);
-    let h = c.heading_at(ped.s);
-    ped.heading = Vec2::new(h.cos(), h.sin()) * ped.dir;
+    let pc = ped.pose_cache;
+    let seg = if pc.lane == ped.lane { c.segment_near(ped.s, pc.seg) } else { c.segment_at(ped.s) };
+    ped.pos = c.point_on_segment(ped.s, seg);
+    let neg = ped.dir < 0.0;
+    if (pc.lane, pc.seg, pc.neg) != (ped.lane, seg, neg) {
+        let h = c.segment_heading(seg);
+        ped.pose_cache = PoseCache { lane: ped.lane, seg, neg, heading: Vec2::new(h.cos(), h.sin()) * ped.dir };
+    }
+    ped.heading = ped.pose_cache.heading;
 }
 
 /// The mid-block crossing from where `ped` walks: straight across the road
