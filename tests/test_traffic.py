@@ -67,6 +67,10 @@ def test_summaries_carry_the_collision_kind(world: World) -> None:
         for s in b.summaries():
             if s is not None:
                 assert (s["collision_kind"] is not None) == s["collision"]
+                assert isinstance(s["collision_ego_fault"], bool)
+                assert s["collision_ego_fault"] <= s["collision"], "no fault without a collision"
+                if s["collision_kind"] == "static":
+                    assert s["collision_ego_fault"], "a static obstacle is always the ego's"
                 kinds.append(s["collision_kind"])
     assert kinds and set(kinds) <= {None, "static", "vehicle", "pedestrian"}
 
@@ -89,6 +93,10 @@ def test_metrics_split_collisions_by_kind() -> None:
     assert m["collision_vehicle_pct"] == 40.0 and m["collision_static_pct"] == 40.0
     assert summarize([])["collisions_by_kind"] == {"static": 0, "vehicle": 0, "pedestrian": 0}
     assert summarize([result(**crash, collision_kind="pedestrian")])["collisions_by_kind"]["pedestrian"] == 1
+    # The ego's own collisions; one recorded before the rule counts as its.
+    m = summarize([result(**crash, collision_kind="vehicle", collision_ego_fault=False),
+                   result(**crash, collision_kind="vehicle", collision_ego_fault=True), result(**crash)])
+    assert m["collisions_ego_fault"] == 2
     with pytest.raises(ResultError, match="collision_kind"):
         summarize([result(**crash, collision_kind="cyclist")])
 

@@ -479,6 +479,7 @@ impl PyBatchEnv {
                     d.set_item("success", s.success)?;
                     d.set_item("collision", s.collision)?;
                     d.set_item("collision_kind", s.collision_kind.map(|k| k.name()))?;
+                    d.set_item("collision_ego_fault", s.collision_ego_fault)?;
                     d.set_item("d0_m", s.d0_m)?;
                     d.set_item("d_final_m", s.d_final_m)?;
                     d.set_item("route_completion", s.route_completion)?;

@@ -12,6 +12,11 @@ A *result* is one finished episode: the simulator's episode summary
   ``"pedestrian"`` or None; ``coral.sim.quantities.COLLISION_KINDS``): what
   a collision hit. A collision result without it (written before traffic
   existed) counts as static: the world had nothing else to hit;
+* ``collision_ego_fault`` (optional bool): whether the ego caused its
+  collision (the simulator's rule, ``env::ego_caused``: a static obstacle
+  always; another road user when the moving ego had left its route lane,
+  drove into one in line ahead, or closed in sideways faster than it).
+  Absent (written before the rule): counted as the ego's;
 * ``route_completion`` (float in [0, 1]): ``clip(1 - d_final/d0, 0, 1)``;
 * ``mean_lateral_m`` (float, m): mean |e_lat| over the episode's steps;
 * ``lane_invasions``, ``off_route_steps``, ``red_encounters``,
@@ -22,7 +27,8 @@ Definitions (Section "Evaluation protocol and metrics" of the paper):
 * ``success_pct`` P_succ: 100 x episodes that reached the goal / episodes.
 * ``collision_pct`` P_coll: 100 x episodes ended by collision / episodes;
   ``collisions_by_kind`` splits the count by what was hit (every kind,
-  zeros included) and ``collision_<kind>_pct`` the rate.
+  zeros included) and ``collision_<kind>_pct`` the rate;
+  ``collisions_ego_fault`` counts those the ego caused.
 * ``off_route_pct`` P_off: 100 x off-route steps / steps, over all
   evaluation timesteps pooled (long episodes weigh more).
 * ``mean_lateral_m`` e_lat (m): mean of the per-step lateral deviation over
@@ -112,9 +118,11 @@ def summarize(results: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     successes = sum(bool(r["success"]) for r in rs)
     collisions = sum(bool(r["collision"]) for r in rs)
     by_kind = {name: 0 for name in COLLISION_KINDS.values()}
+    ego_fault = 0
     for r in rs:
         if r["collision"]:
             by_kind[r.get("collision_kind") or "static"] += 1
+            ego_fault += bool(r.get("collision_ego_fault", True))
     ended = {name: 0 for name in REASONS.values()}
     for r in rs:
         ended[r["reason"]] += 1
@@ -128,6 +136,7 @@ def summarize(results: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
         "success_pct": _pct(successes, n),
         "collision_pct": _pct(collisions, n),
         "collisions_by_kind": by_kind,
+        "collisions_ego_fault": ego_fault,
         **{f"collision_{kind}_pct": _pct(c, n) for kind, c in by_kind.items()},
         "off_route_pct": _pct(sum(int(r["off_route_steps"]) for r in rs), steps),
         "mean_lateral_m": (sum(float(r["mean_lateral_m"]) * int(r["steps"]) for r in rs) / steps) if steps else None,

@@ -299,6 +299,7 @@ def metric_columns(with_comp: bool = True, with_counts: bool = True) -> list[Col
         kinds = list(COLLISION_KINDS.values())
         cols += [Column("collisions_by_kind", f"Coll ({'/'.join(kinds)})", data=False)]
         cols += [Column(f"collisions_{k}", f"collisions {k}", markdown=False) for k in kinds]
+        cols += [Column("collisions_ego_fault", "collisions ego-caused", markdown=False)]
         cols += [Column(f"ended_{r}", f"ended {r}", markdown=False) for r in REASONS.values()]
     return cols
 
@@ -314,6 +315,8 @@ def metric_row(m: dict[str, Any]) -> dict[str, Any]:
     row["collisions_by_kind"] = "/".join(str(c) for c in counts)
     for k, c in zip(COLLISION_KINDS.values(), counts):
         row[f"collisions_{k}"] = c
+    # Summarized before the fault rule: the static world's were all the ego's.
+    row["collisions_ego_fault"] = m.get("collisions_ego_fault", m.get("collisions"))
     for r, count in (m.get("ended") or {}).items():
         row[f"ended_{r}"] = count
     return row
