@@ -368,13 +368,15 @@ def wilson_interval_low(k: int, n: int) -> float:
 def test_runs_that_differ_only_in_config_keys_are_two_configurations(tmp_path: Path) -> None:
     """A study arm's `set` of PPO keys shows only in config.json: the runs
     group by the keys that differ, and the labels name them; a key only
-    newer runs record does not split one configuration."""
+    newer runs record does not split one configuration, nor does the path
+    a config was read from (another checkout of the same study)."""
     srcs = []
     for name, dist, seed, extra in (("g0", "gaussian", 0, {}), ("g1", "gaussian", 1, {"new_key": 1}),
                                     ("b0", "beta", 0, {})):
         run = make_run(tmp_path / name, run_json(seed=seed))
         (run / "config.json").write_text(json.dumps({"ppo": {"action_dist": dist, **extra},
-                                                     "train": {"sim_threads": seed + 1}}))
+                                                     "train": {"sim_threads": seed + 1},
+                                                     "source": f"/checkout-{name}/configs/coral.toml"}))
         ev = make_eval(tmp_path / f"e-{name}", {"grid": successes(50 if dist == "gaussian" else 90)},
                        info=run_json(seed=seed), policy="model")
         srcs.append(f"{run}:{ev}")

@@ -84,7 +84,10 @@ PROGRESS = "progress.csv"
 #: between configurations.
 _NOT_SETTINGS = frozenset({"train.sim_threads", "train.checkpoint_every_steps", "train.stage_eval_episodes",
                            "train.stage_eval_min_steps", "curriculum.reward_schedule",
-                           "curriculum.distance_schedule", "train.lidar_bins", "train.total_steps"})
+                           "curriculum.distance_schedule", "train.lidar_bins", "train.total_steps",
+                           # Where the config was read from, not what it holds
+                           # (run.json's config already names the file).
+                           "source"})
 
 
 def _flat_settings(d: Any, prefix: str = "") -> dict[str, str]:
