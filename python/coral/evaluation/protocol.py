@@ -47,7 +47,6 @@ ProgressFn = Callable[[int, int], None]
 # -- stages --------------------------------------------------------------------
 
 
-
 def load_stages(path: str | Path | None = None) -> list[dict[str, Any]]:
     """The ``[[stage]]`` tables of a CORAL config (default
     :data:`PAPER_CONFIG`) as StageParams dicts (d_min_m, d_max_m, tolerances,
