@@ -25,14 +25,7 @@ fn main() {
     } else {
         World::town(town, 0).unwrap()
     };
-    let traffic = TrafficConfig {
-        vehicles_per_km: 10.0,
-        parked_per_km: 20.0,
-        stalled_probability: 0.3,
-        pedestrians_per_km: 10.0,
-        jaywalk_per_min: 0.1,
-        ..Default::default()
-    };
+    let traffic = TrafficConfig::benchmark();
     let mut c = EnvConfig { mode: Mode::Eval, traffic, ..Default::default() };
     c.stage.d_min_m = 100.0;
     c.stage.d_max_m = 150.0;

@@ -3,7 +3,7 @@
 //! evaluation episodes without running a red light. A failure is treated as
 //! a simulator bug until shown otherwise, so each one is printed.
 //!
-//! With traffic ([`traffic`]: 10 NPC vehicles per km of driving lane,
+//! With traffic ([`TrafficConfig::benchmark`]: 10 NPC vehicles per km of driving lane,
 //! 20 parked per km of kerb where the map has kerb lanes, a stalled vehicle
 //! on the route in 30 % of episodes, 10 pedestrians per km of sidewalk
 //! crossing at junctions and 0.1 times a minute each mid-block) it must
@@ -25,18 +25,6 @@ use coral_sim::config::{EnvConfig, Mode};
 use coral_sim::env::EpisodeSummary;
 use coral_sim::traffic::TrafficConfig;
 use coral_sim::world::World;
-
-/// The traffic the autopilot is checked in (see the module doc).
-fn traffic() -> TrafficConfig {
-    TrafficConfig {
-        vehicles_per_km: 10.0,
-        parked_per_km: 20.0,
-        stalled_probability: 0.3,
-        pedestrians_per_km: 10.0,
-        jaywalk_per_min: 0.1,
-        ..Default::default()
-    }
-}
 
 fn drive(w: World, episodes: usize) -> Vec<EpisodeSummary> {
     drive_in(w, episodes, TrafficConfig::default())
@@ -155,7 +143,7 @@ fn check_in_traffic(town: &str, eps: &[EpisodeSummary]) -> Vec<String> {
 fn autopilot_reaches_the_goal_in_traffic_on_every_builtin_town() {
     let mut missed = Vec::new();
     for preset in coral_sim::town::PRESETS {
-        missed.extend(check_in_traffic(preset, &drive_in(World::town(preset, 0).unwrap(), 200, traffic())));
+        missed.extend(check_in_traffic(preset, &drive_in(World::town(preset, 0).unwrap(), 200, TrafficConfig::benchmark())));
     }
     assert!(missed.is_empty(), "{missed:#?}");
 }
@@ -169,7 +157,7 @@ fn autopilot_reaches_the_goal_in_traffic_on_every_shared_carla_town() {
     let mut missed = Vec::new();
     for town in ["Town01", "Town02", "Town05", "Town06", "Town07"] {
         let w = World::from_xodr(&dir.join(format!("{town}.xodr")), &Default::default()).unwrap();
-        missed.extend(check_in_traffic(town, &drive_in(w, 200, traffic())));
+        missed.extend(check_in_traffic(town, &drive_in(w, 200, TrafficConfig::benchmark())));
     }
     assert!(missed.is_empty(), "{missed:#?}");
 }

@@ -23,7 +23,8 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-#: The traffic the autopilot is checked in (``crates/coral-sim/tests/autopilot.rs``):
+#: The traffic the autopilot is checked in (``TrafficConfig::benchmark()`` in the simulator;
+#: ``crates/coral-sim/tests/autopilot.rs``), coral-traffic v1's densities:
 #: 10 NPC vehicles per km of driving lane, 20 parked per km of kerb (where the
 #: map has kerb lanes: Town05, Town07), a stalled vehicle on the route in 30 %
 #: of episodes, 10 pedestrians per km of sidewalk, each crossing mid-block

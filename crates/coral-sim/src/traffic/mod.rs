@@ -273,6 +273,24 @@ impl TrafficConfig {
         Ok(())
     }
 
+    /// The densities of the traffic benchmark "coral-traffic v1"
+    /// (docs/evaluation.md), in which the autopilot is checked: 10 NPC
+    /// vehicles and 20 parked per km, a stall in 30 % of episodes, 10
+    /// pedestrians per km of sidewalk crossing mid-block 0.1 times a minute;
+    /// everything else the defaults. Python states the same table as
+    /// `coral.evaluation.autopilot.TRAFFIC_CHECK` (and
+    /// `configs/coral-traffic.toml` trains in it).
+    pub fn benchmark() -> TrafficConfig {
+        TrafficConfig {
+            vehicles_per_km: 10.0,
+            parked_per_km: 20.0,
+            stalled_probability: 0.3,
+            pedestrians_per_km: 10.0,
+            jaywalk_per_min: 0.1,
+            ..TrafficConfig::default()
+        }
+    }
+
     /// This config with `stage`'s density overrides in place of its own
     /// (what that stage's episodes get).
     pub fn for_stage(&self, stage: &crate::config::StageParams) -> TrafficConfig {
