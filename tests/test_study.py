@@ -292,6 +292,25 @@ def test_collect_copies_only_the_small_files(tmp_path: Path) -> None:
     assert "14 jobs" in status_text(into)
 
 
+def test_collect_only_copies_the_matching_jobs_and_refuses_a_pattern_that_matches_none(tmp_path: Path) -> None:
+    _run(tmp_path, FakeRunner())
+    st = tmp_path / "st"
+    into = tmp_path / "results" / "tiny"
+    # A first collection, then one job redone elsewhere: only that job's files change.
+    collect(st, into)
+    first = (into / "jobs/train-coral-compact-seed0/job.json").read_text()
+    (st / "evals/coral-compact-seed0-fixed/summary.json").write_text('{"redone": true}')
+    (st / "jobs/train-coral-compact-seed0/job.json").write_text('{"status": "pending"}')
+    copied = {p.relative_to(into).as_posix() for p in collect(st, into, only=["eval-coral-compact-seed0-*"])}
+    assert "study.json" in copied and "evals/coral-compact-seed0-fixed/summary.json" in copied
+    assert "jobs/eval-coral-compact-seed0-fixed/job.json" in copied
+    assert not any(p.startswith(("runs/", "jobs/train-")) for p in copied), copied
+    assert (into / "evals/coral-compact-seed0-fixed/summary.json").read_text() == '{"redone": true}'
+    assert (into / "jobs/train-coral-compact-seed0/job.json").read_text() == first
+    with pytest.raises(ConfigError, match="--only 'eval-nothing-\\*'"):
+        collect(st, into, only=["eval-nothing-*"])
+
+
 # -- real runs ---------------------------------------------------------------------------------
 
 

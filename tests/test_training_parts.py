@@ -315,9 +315,10 @@ def test_each_tuned_config_differs_from_its_base_config_in_its_one_key(name: str
     assert [k for k in was if was[k] != tuned[k] and k != "source"] == [key]
 
 
-#: Configs that change the world, not the method: the same config in
-#: traffic (the ``[traffic]`` table and its ramp over the stages).
-WORLDS = [("coral-traffic.toml", "coral.toml")]
+#: Configs that train in traffic (the ``[traffic]`` table and its ramp over
+#: the stages) and are otherwise their base: the paper's in the traffic
+#: benchmark, and the recommended one (the Beta policy, trained in traffic).
+WORLDS = [("coral-traffic.toml", "coral.toml"), ("coral-recommended.toml", "coral-beta.toml")]
 
 
 @pytest.mark.parametrize("name, base", WORLDS)

@@ -519,7 +519,7 @@ def _add_study_parser(sub: Any) -> None:
         from coral.studies.jobs import load_jobs
 
         into = Path(args.into) if args.into else Path("results") / str(load_jobs(Path(args.dir))[0]["name"])
-        files = copy_small(Path(args.dir), into)
+        files = copy_small(Path(args.dir), into, only=args.only or None)
         print(f"copied {len(files)} files into {into}")
         return 0
 
@@ -550,6 +550,9 @@ def _add_study_parser(sub: Any) -> None:
     c = ssub.add_parser("collect", help="copy the small files the report needs (no models, frames, logs)")
     c.add_argument("dir", metavar="DIR", help="study directory")
     c.add_argument("--into", default=None, help="destination (default: results/<study name>)")
+    c.add_argument("--only", action="append", default=[], metavar="GLOB",
+                   help="copy only the jobs whose names match GLOB (repeatable; not the jobs they depend on), "
+                        "with the study's own files: what a second directory of the same study ran")
     c.set_defaults(func=collect)
 
 

@@ -4,6 +4,7 @@ needs (``coral study status|report|collect``)."""
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import shutil
 import sys
@@ -11,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from coral.common import atomic
+from coral._sim import ConfigError
 from coral.evaluation.report import build_report
 from coral.evaluation.runs import RUN_FILE, SUMMARY_FILE
 from coral.studies.jobs import JOB_FILE, JOBS_DIR, STATUSES, STUDY_FILE, Job, is_complete, load_jobs, read_record
@@ -166,28 +168,56 @@ SMALL_FILES = frozenset({RUN_FILE, "config.json", "config.toml", "progress.csv",
 SKIP_DIRS = frozenset({"final", "checkpoints", "tb"})
 
 
-def collect(study_dir: Path, into: Path) -> list[Path]:
+def collect(study_dir: Path, into: Path, only: list[str] | None = None) -> list[Path]:
     """Copies the small files (:data:`SMALL_FILES`, ``stage_evals/*.jsonl``)
     of ``study_dir`` into ``into``, keeping the layout; never a model,
-    normalization statistics, VAE, frames or TensorBoard log."""
+    normalization statistics, VAE, frames or TensorBoard log.
+
+    :param only: glob patterns of job names (as ``coral study run --only``,
+        but without the jobs they depend on): copy the study's own files and
+        those of the matching jobs only (their ``jobs/NAME`` record and
+        output directory). For a study continued in a second directory,
+        this adds what that directory ran to a collection of the first
+        without overwriting the first one's records of jobs it did not run.
+    """
     if not (study_dir / STUDY_FILE).is_file():
         raise FileNotFoundError(f"{study_dir / STUDY_FILE}: not a study directory")
     if into.resolve() == study_dir.resolve() or study_dir.resolve() in into.resolve().parents:
         raise FileExistsError(f"--into {into}: must lie outside the study directory {study_dir}")
-    copied = []
+    roots = [study_dir]
+    if only:
+        _, jobs = load_jobs(study_dir)
+        chosen: list[Job] = []
+        for pat in only:
+            hits = [j for j in jobs if fnmatch.fnmatchcase(j.name, pat)]
+            if not hits:
+                raise ConfigError(f"--only {pat!r}: matches none of the study's {len(jobs)} jobs "
+                                  "(`coral study status DIR` lists their names)")
+            chosen += [j for j in hits if j not in chosen]
+        roots = [study_dir / STUDY_FILE, study_dir / "study.toml"]
+        roots += [p for j in chosen for p in (study_dir / JOBS_DIR / j.name, study_dir / j.out)]
+    copied: list[Path] = []
+
+    def take(p: Path) -> None:
+        if p.is_file() and (p.name in SMALL_FILES or (p.parent.name == "stage_evals" and p.suffix == ".jsonl")):
+            dest = into / p.relative_to(study_dir)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(p, dest)
+            copied.append(dest)
 
     def walk(d: Path) -> None:
         for p in sorted(d.iterdir()):
             if p.is_dir():
                 if p.name not in SKIP_DIRS:
                     walk(p)
-            elif p.is_file() and (p.name in SMALL_FILES or (p.parent.name == "stage_evals" and p.suffix == ".jsonl")):
-                dest = into / p.relative_to(study_dir)
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(p, dest)
-                copied.append(dest)
+            else:
+                take(p)
 
-    walk(study_dir)
+    for r in roots:
+        if r.is_dir():
+            walk(r)
+        else:
+            take(r)
     return copied
 
 
