@@ -215,11 +215,51 @@ def test_random_and_function_policies(world: World, short_list: list[str]) -> No
 
     rs = evaluate(brake, world, short_list[:3], n_envs=2)
     assert all(r["reason"] == "stuck" and r["steps"] == 600 for r in rs)
-    assert max(seen) == 2 and min(seen) == 1, "idle envs are not passed to the policy"
+    assert set(seen) == {16}, "always batches of PLAY_ROWS rows"
+    # Envs 0 and 1 play list blocks [0, 1] and [2]: a call per step while one plays.
+    assert len(seen) == 2 * 600
     with pytest.raises(coral.ConfigError, match="shape"):
         evaluate(lambda o: o[:, :2], world, short_list[:1])
     with pytest.raises(coral.ConfigError, match="policy 'bogus'"):
         evaluate("bogus", world, short_list[:1])
+
+
+def test_a_network_policy_s_results_do_not_depend_on_the_batch(world: World, short_list: list[str]) -> None:
+    """A network's output for a row changes (~1e-6) with the number of rows
+    in its batch; the evaluation calls it on batches of one size, so neither
+    --envs, nor a resumed evaluation playing only part of the list, nor a
+    one-env replay (`coral render`) changes an episode."""
+    import torch
+
+    from coral.common.batches import PLAY_ROWS, in_fixed_batches
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(99, 256), torch.nn.Tanh(), torch.nn.Linear(256, 256), torch.nn.Tanh(),
+                              torch.nn.Linear(256, 3))
+
+    def drive(obs: Any) -> Any:
+        with torch.no_grad():
+            out = net(torch.as_tensor(obs)).numpy()
+        # Steer from the net, throttle about 0.6 with the net's wobble, no brake.
+        return np.stack([np.tanh(out[:, 0]), 0.6 + 0.1 * np.tanh(out[:, 1]), np.zeros(len(out))], 1).astype(np.float32)
+
+    rng = np.random.default_rng(0)
+    rows = rng.uniform(-1, 1, (PLAY_ROWS, 99)).astype(np.float32)
+    assert any(not np.array_equal(drive(rows[:m])[0], drive(rows)[0]) for m in range(1, PLAY_ROWS)), \
+        "this torch gives a row the same output in every batch size: the test shows nothing here"
+    # What the scheme rests on: in a batch of PLAY_ROWS rows, a row's output
+    # depends neither on its position nor on the rows beside it.
+    ref = drive(rows)[3]
+    for pos in (0, 7, PLAY_ROWS - 1):
+        other = rng.uniform(-1, 1, (PLAY_ROWS, 99)).astype(np.float32)
+        other[pos] = rows[3]
+        np.testing.assert_array_equal(drive(other)[pos], ref)
+    np.testing.assert_array_equal(in_fixed_batches(drive, rows[3:4])[0], ref)
+    np.testing.assert_array_equal(in_fixed_batches(drive, np.concatenate([rows, rows[:5]]))[PLAY_ROWS + 3], ref)
+
+    a = evaluate(drive, world, short_list, n_envs=4)
+    assert evaluate(drive, world, short_list, n_envs=1) == a
+    assert evaluate(drive, world, short_list[2:], n_envs=3, indices=[2, 3, 4, 5]) == a[2:]
 
 
 def test_evaluate_rejects_episodes_of_another_map(short_list: list[str]) -> None:

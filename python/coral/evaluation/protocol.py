@@ -28,6 +28,7 @@ from coral._sim import BatchEnv, ConfigError, EpisodeError, World
 from coral.config import DEFAULT_CONFIG, STAGE_TRAFFIC_KEYS, read_tables
 from coral.common.atomic import atomic_open
 from coral.sim.layout import ACTION_HIGH, ACTION_LOW
+from coral.common.batches import in_fixed_batches
 from coral.systems.models import PolicyFn
 
 #: The repository's paper configuration (per-stage settings).
@@ -165,6 +166,19 @@ def episode_info(spec: str) -> dict[str, Any]:
 # -- playing a list --------------------------------------------------------------
 
 
+def act(policy: PolicyFn, obs: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """``policy``'s actions ``(n, 3)`` for ``obs`` ``(n, d)``, called on
+    batches of exactly :data:`coral.common.batches.PLAY_ROWS` rows (see
+    :func:`coral.common.batches.in_fixed_batches`: why)."""
+    def checked(o: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        a = np.asarray(policy(o), dtype=np.float32)
+        if a.shape != (len(o), 3):
+            raise ConfigError(f"policy returned actions of shape {a.shape}, expected ({len(o)}, 3)")
+        return a
+
+    return in_fixed_batches(checked, obs)
+
+
 class RandomPolicy:
     """Uniform actions in the action box from one generator per episode
     (seeded by the policy seed and the episode's list index), so an
@@ -246,7 +260,10 @@ def evaluate(
         (default: Stage 4 of ``configs/coral.toml``); its tolerances are
         ignored in evaluation mode.
     :param n_envs: parallel environments (at most one per episode); each
-        plays a contiguous block of the list (``BatchEnv`` deals them).
+        plays a contiguous block of the list (``BatchEnv`` deals them). The
+        policy is called through :func:`act`, so every episode's result is
+        the same whatever ``n_envs`` and whichever episodes are played with
+        it (a resumed evaluation plays only the missing ones).
     :param progress: called with (finished, total) after each step on which
         episodes finished.
     :param config: extra environment config (e.g. ``{"lidar": {"n_bins":
@@ -301,10 +318,7 @@ def evaluate(
             actions = np.zeros((n, 3), dtype=np.float32)
             if live:
                 obs = observer(env, rows=live) if observer is not None else env.obs()[live]
-                a = np.asarray(policy(obs), dtype=np.float32)
-                if a.shape != (len(live), 3):
-                    raise ConfigError(f"policy returned actions of shape {a.shape}, expected ({len(live)}, 3)")
-                actions[live] = a
+                actions[live] = act(policy, obs)
             actions = np.ascontiguousarray(actions)
         env.step(actions)
         done = env.done()

@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from coral._sim import BatchEnv, ConfigError, InputError
+from coral.common.batches import in_fixed_batches
 from coral.sim.layout import ObservationLayout
 from coral.sim.quantities import QUANTITY
 from coral.envs.observed import F32
@@ -81,7 +82,9 @@ class VaeEncoder:
             raise InputError(f"the camera shows class {name!r} (id {c}), which this VAE does not know: it was trained on "
                              f"{k} classes {list(self.vae.classes)}; retrain it on frames with that class "
                              f"(or turn off what draws it, e.g. traffic.pedestrians_per_km = 0)")
-        return self._encode(self.vae, frames)
+        # In batches of one size, so that a frame's latent is the same in
+        # every batch it is encoded in (see in_fixed_batches).
+        return in_fixed_batches(lambda f: self._encode(self.vae, f), frames)
 
 
 class LatentObserver:

@@ -19,7 +19,7 @@ from coral.common.atomic import atomic_path
 from coral.envs.topdown import (_arr, _font, AGENT, Frame, GRASS, LIGHT, LIGHT_UNKNOWN, MapLayer, OBSTACLE,
                                 OTHER_OBSTACLE, Painter, Replay, RGB, ROAD, ROUTE, _scale_bar, SIDEWALK, SS, TRAIL,
                                 VEHICLE, View, WHITE, YELLOW)
-from coral.evaluation.protocol import Policy, RandomPolicy, eval_config
+from coral.evaluation.protocol import Policy, RandomPolicy, act, eval_config
 from coral.sim.layout import ObservationLayout
 from coral.sim.quantities import QUANTITY, REASONS
 
@@ -65,7 +65,8 @@ def record_episode(world: World, spec: str, policy: Policy, *, stage: Mapping[st
         else:
             assert callable(policy)
             obs = observer(env) if observer is not None else env.obs()
-            a = np.ascontiguousarray(np.asarray(policy(obs), dtype=np.float32).reshape(1, 3))
+            # Called as the evaluation calls it, so the replay is the evaluated episode.
+            a = np.ascontiguousarray(act(policy, obs))
         env.step(a)
         step += 1
         trail.append(env.poses()[0].copy())
