@@ -1,7 +1,8 @@
 //! Traffic cost: a batch step of N = 64 envs on the default town with 30
 //! NPC vehicles per env (and with 20 pedestrians besides) against the same
-//! batch without traffic, and one 64-bin LiDAR scan with the agents of a
-//! running env against the static scan from the same poses.
+//! batch without traffic, the same on CARLA's Town05 when
+//! `../shared/maps/carla` is there, and one 64-bin LiDAR scan with the
+//! agents of a running env against the static scan from the same poses.
 
 mod common;
 
@@ -37,17 +38,28 @@ fn pedestrian_cfg(w: &World) -> EnvConfig {
 fn bench_traffic(c: &mut Criterion) {
     let w = Arc::new(World::town(coral_sim::town::DEFAULT_PRESET, 0).expect("default town builds"));
     let n = 64;
-    let mut g = c.benchmark_group("traffic_step");
-    for (name, cfg) in
-        [("static", EnvConfig::default()), ("vehicles30", traffic_cfg(&w)), ("vehicles30_pedestrians20", pedestrian_cfg(&w))]
-    {
-        let (mut b, mut acts) = batch(&w, cfg, n, 0);
-        g.throughput(Throughput::Elements(n as u64));
-        g.bench_with_input(BenchmarkId::new(name, n), &n, |bench, _| {
-            bench.iter_custom(|iters| timed_steps(&mut b, &mut acts, iters))
-        });
+    let mut worlds = vec![("traffic_step", w.clone())];
+    let town05 = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/maps/carla/Town05.xodr");
+    if town05.exists() {
+        worlds.push(("traffic_step_town05", Arc::new(World::from_xodr(&town05, &Default::default()).expect("Town05 loads"))));
+    } else {
+        eprintln!("skipping the Town05 traffic step: {} is absent", town05.display());
     }
-    g.finish();
+    for (group, world) in &worlds {
+        let mut g = c.benchmark_group(*group);
+        for (name, cfg) in [
+            ("static", EnvConfig::default()),
+            ("vehicles30", traffic_cfg(world)),
+            ("vehicles30_pedestrians20", pedestrian_cfg(world)),
+        ] {
+            let (mut b, mut acts) = batch(world, cfg, n, 0);
+            g.throughput(Throughput::Elements(n as u64));
+            g.bench_with_input(BenchmarkId::new(name, n), &n, |bench, _| {
+                bench.iter_custom(|iters| timed_steps(&mut b, &mut acts, iters))
+            });
+        }
+        g.finish();
+    }
 
     // Poses and NPC bodies of 64 envs mid-episode.
     let (b, _) = batch(&w, pedestrian_cfg(&w), n, 0);
