@@ -25,8 +25,12 @@ def in_fixed_batches(fn: Callable[[npt.NDArray[Any]], npt.ArrayLike], x: npt.NDA
     it (``--envs``, the tail of a list, a resumed evaluation that plays only
     the missing episodes, a one-env ``coral render`` replay); within a batch
     of that size a row's output depends neither on its position nor on its
-    neighbours (``tests/test_eval.py`` checks both). Training's rollouts
-    always batch their ``n_envs`` rows and are unaffected.
+    neighbours (``tests/test_eval.py`` checks both). CORAL's training is
+    unaffected (its rollouts batch their ``n_envs`` rows, its observation
+    is the simulator's vector); a camera baseline's VAE encoder goes
+    through this in training too, so the latents of the terminal
+    observations of the envs that just finished an episode (encoded apart
+    from the others) differ from those of commits before this module.
     """
     parts = []
     for lo in range(0, len(x), rows):

@@ -27,8 +27,8 @@ import numpy.typing as npt
 from coral._sim import BatchEnv, ConfigError, EpisodeError, World
 from coral.config import DEFAULT_CONFIG, STAGE_TRAFFIC_KEYS, read_tables
 from coral.common.atomic import atomic_open
-from coral.sim.layout import ACTION_HIGH, ACTION_LOW
 from coral.common.batches import in_fixed_batches
+from coral.sim.layout import ACTION_HIGH, ACTION_LOW
 from coral.systems.models import PolicyFn
 
 #: The repository's paper configuration (per-stage settings).
