@@ -4,7 +4,6 @@ needs (``coral study status|report|collect``)."""
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import shutil
 import sys
@@ -12,10 +11,10 @@ from pathlib import Path
 from typing import Any
 
 from coral.common import atomic
-from coral._sim import ConfigError
 from coral.evaluation.report import build_report
 from coral.evaluation.runs import RUN_FILE, SUMMARY_FILE
-from coral.studies.jobs import JOB_FILE, JOBS_DIR, STATUSES, STUDY_FILE, Job, is_complete, load_jobs, read_record
+from coral.studies.jobs import (JOB_FILE, JOBS_DIR, STATUSES, STUDY_FILE, Job, is_complete, load_jobs, matching,
+                                read_record)
 
 # -- status ----------------------------------------------------------------------------------
 
@@ -186,14 +185,7 @@ def collect(study_dir: Path, into: Path, only: list[str] | None = None) -> list[
         raise FileExistsError(f"--into {into}: must lie outside the study directory {study_dir}")
     roots = [study_dir]
     if only:
-        _, jobs = load_jobs(study_dir)
-        chosen: list[Job] = []
-        for pat in only:
-            hits = [j for j in jobs if fnmatch.fnmatchcase(j.name, pat)]
-            if not hits:
-                raise ConfigError(f"--only {pat!r}: matches none of the study's {len(jobs)} jobs "
-                                  "(`coral study status DIR` lists their names)")
-            chosen += [j for j in hits if j not in chosen]
+        chosen = matching(load_jobs(study_dir)[1], only)
         roots = [study_dir / STUDY_FILE, study_dir / "study.toml"]
         roots += [p for j in chosen for p in (study_dir / JOBS_DIR / j.name, study_dir / j.out)]
     copied: list[Path] = []

@@ -7,7 +7,6 @@ pending. Which processes run the jobs is the backend's business
 from __future__ import annotations
 
 import dataclasses
-import fnmatch
 import json
 import time
 from pathlib import Path
@@ -15,7 +14,7 @@ from typing import Any, Protocol
 
 from coral._sim import ConfigError
 from coral.common import atomic
-from coral.studies.jobs import STUDY_FILE, Job, Outcome, expand, is_complete, read_record, write_record
+from coral.studies.jobs import STUDY_FILE, Job, Outcome, expand, is_complete, matching, read_record, write_record
 from coral.studies.spec import Study
 
 
@@ -64,13 +63,7 @@ def select(jobs: list[Job], only: list[str]) -> list[Job]:
     if not only:
         return jobs
     by_name = {j.name: j for j in jobs}
-    chosen: set[str] = set()
-    for pat in only:
-        hits = [j.name for j in jobs if fnmatch.fnmatchcase(j.name, pat)]
-        if not hits:
-            raise ConfigError(f"--only {pat!r}: matches none of the study's {len(jobs)} jobs "
-                              "(`coral study status DIR` lists their names)")
-        chosen.update(hits)
+    chosen = {j.name for j in matching(jobs, only)}
     todo = list(chosen)
     while todo:
         for d in by_name[todo.pop()].deps:

@@ -31,6 +31,7 @@ interrupted ``coral vae train`` continues with ``--resume``.
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import shutil
@@ -42,6 +43,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from coral._sim import ConfigError
 from coral.common import atomic
 from coral.evaluation.runs import map_label
 from coral.studies.spec import Study
@@ -157,6 +159,20 @@ def expand(study: Study) -> list[Job]:
     names = [j.name for j in jobs]
     assert len(set(names)) == len(names), "job names must be unique"  # arm and list names are checked
     return jobs
+
+
+def matching(jobs: list[Job], patterns: Sequence[str]) -> list[Job]:
+    """The jobs whose names match one of the glob patterns (``--only``), in
+    the study's order. A pattern that matches no job is an error naming it,
+    so that a typo does not quietly select nothing."""
+    hit: set[str] = set()
+    for pat in patterns:
+        names = [j.name for j in jobs if fnmatch.fnmatchcase(j.name, pat)]
+        if not names:
+            raise ConfigError(f"--only {pat!r}: matches none of the study's {len(jobs)} jobs "
+                              "(`coral study status DIR` lists their names)")
+        hit.update(names)
+    return [j for j in jobs if j.name in hit]
 
 
 def _eval_args(spec: str, lst: Any, config: str, out: str) -> tuple[str, ...]:
