@@ -75,6 +75,32 @@ def test_squashed_gaussian_log_prob_matches_torch_tanh_transform() -> None:
     np.testing.assert_allclose(d.mode().numpy(), np.tanh(mean.numpy()), atol=1e-12)
 
 
+def test_squashed_gaussian_recovers_its_samples_however_far_out_the_mean() -> None:
+    """PPO stores the squashed action and recomputes its log-probability
+    from it by atanh: that must be the sample's own log-probability even
+    where the actor's output is far beyond tanh's float32 range, and the
+    entropy estimate (minus the mean log-probability) must stay bounded
+    there (unbounded, it drove two Town05 seeds to NaN)."""
+    torch.manual_seed(0)
+    log_std = torch.tensor([-0.5, -0.5])
+    estimates = []
+    for far in (1e2, 1e4, 1e6):
+        d = CoralPolicy(gym.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32),
+                        gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32), lambda _: 1e-4,
+                        action_dist="squashed_gaussian").action_dist
+        d.proba_distribution(torch.tensor([[far, -far]] * 512), log_std)
+        a = d.sample()
+        stored = d.log_prob(a)
+        exact = d.log_prob(a, d.gaussian_actions)
+        np.testing.assert_allclose(stored.numpy(), exact.numpy(), atol=0.05)
+        assert bool((a.abs() < 1.0).all()) and bool(torch.isfinite(stored).all())
+        estimates.append(-float(stored.mean()))
+    assert max(estimates) - min(estimates) < 0.5, estimates
+    # near the centre the bound changes the mean by under 1 %
+    d.proba_distribution(torch.tensor([[0.5, -1.0]]), log_std)
+    np.testing.assert_allclose(d.distribution.mean.numpy(), [[0.5, -1.0]], rtol=0.01)
+
+
 @pytest.mark.parametrize("dist", ["squashed_gaussian", "beta"])
 @pytest.mark.parametrize("space", ACTION_SPACE_NAMES)
 def test_policy_samples_and_deterministic_actions_are_in_the_box(dist: str, space: str) -> None:
@@ -147,6 +173,30 @@ def test_train_save_load_and_eval_with_each_distribution(tmp_path: Path, dist: s
                  "--envs", "2", "--out", str(out), "--quiet"]) == 0
     results = (out / "compact" / "results.jsonl").read_text().splitlines()
     assert len(results) == 2
+
+
+def test_training_that_diverges_stops_with_an_error_naming_it(tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    from stable_baselines3 import PPO
+
+    from coral.training.callbacks import TrainingDiverged
+
+    update = PPO.train
+
+    def poisoned(self: PPO) -> None:
+        update(self)
+        with torch.no_grad():
+            self.policy.action_net.weight[0, 0] = float("nan")
+
+    monkeypatch.setattr(PPO, "train", poisoned)
+    run = tmp_path / "run"
+    with pytest.raises(TrainingDiverged, match=r"training diverged by step 512: the policy's action_net.weight "
+                                               r"hold NaN or infinite values"):
+        train(RunSpec(config=load_config(overrides={**TINY, "train.checkpoint_every_steps": 256}), map="compact",
+                      out=run, seed=0, total_steps=2048, progress=False))
+    # the checkpoint due at that rollout start was not written from the poisoned update
+    assert not list(run.glob("checkpoints/step_*"))
+    assert not (run / "final").exists()
 
 
 def test_clip_reward_reaches_the_normalizer(tmp_path: Path) -> None:

@@ -6,9 +6,11 @@ stable-baselines3 distributions, and :class:`CoralPolicy`, the
   action box (the paper's setting). Models with it are plain
   ``ActorCriticPolicy`` ones.
 - ``squashed_gaussian``: a Gaussian squashed by tanh into [-1, 1] and
-  scaled to the box, with the log-det-Jacobian correction (SB3's
-  :class:`~stable_baselines3.common.distributions.SquashedDiagGaussianDistribution`);
-  the deterministic action is the squashed mean.
+  scaled to the box, with the log-det-Jacobian correction
+  (:class:`BoundedSquashedGaussian`, SB3's
+  :class:`~stable_baselines3.common.distributions.SquashedDiagGaussianDistribution`
+  with its mean and samples kept where tanh can be inverted); the
+  deterministic action is the squashed mean.
 - ``beta``: a Beta distribution per action on [-1, 1] scaled to the box
   (Chou et al. 2017; Roach, Zhang et al. 2021), concentrations
   ``softplus(x) + 1`` so that it is unimodal. The deterministic action is
@@ -94,6 +96,43 @@ class BetaDistribution(Distribution):
         return actions, self.log_prob(actions)
 
 
+class BoundedSquashedGaussian(SquashedDiagGaussianDistribution):
+    """SB3's tanh-squashed Gaussian with its mean and its samples inside
+    ``[-PRE_TANH_BOUND, PRE_TANH_BOUND]`` before the tanh.
+
+    Why: PPO stores the squashed action and recovers the Gaussian sample
+    with atanh, which float32 can do only while tanh stays below 1 (up to
+    about 9; SB3 clamps beyond, to 8.3). A mean past that makes every stored
+    action 1.0, its log-probability that of 8.3 under the true mean, and the
+    entropy estimate PPO uses without a closed form (minus the mean
+    log-probability) grows without bound as the mean moves further out. On
+    Town05 (configs/coral-squashed.toml) two of three seeds of the unbounded
+    version did that: their actor's largest output over 4,096 random
+    normalized observations went from 11 (seed 1, step 301k) and 10 (seed 2,
+    350k) to 5e5 and 7e5 one checkpoint later, and training ended in NaN.
+    Here the mean is ``B tanh(m / B)`` and samples are clamped to ``±B``:
+    atanh recovers every stored sample (to ~1e-3 at the bound), so rollout
+    and update compute the same log-probability of the same sample. At B = 6
+    the squashed box reaches 1 - 1.2e-5 of its edges."""
+
+    PRE_TANH_BOUND = 6.0
+
+    @classmethod
+    def bounded_mean(cls, mean_actions: torch.Tensor) -> torch.Tensor:
+        b = cls.PRE_TANH_BOUND
+        return b * torch.tanh(mean_actions / b)
+
+    def proba_distribution(self, mean_actions: torch.Tensor,  # type: ignore[override]
+                           log_std: torch.Tensor) -> BoundedSquashedGaussian:
+        super().proba_distribution(self.bounded_mean(mean_actions), log_std)
+        return self
+
+    def sample(self) -> torch.Tensor:
+        b = self.PRE_TANH_BOUND
+        self.gaussian_actions = self.distribution.rsample().clamp(-b, b)
+        return torch.tanh(self.gaussian_actions)
+
+
 class CoralPolicy(ActorCriticPolicy):
     """SB3's actor-critic with a bounded action distribution
     (``action_dist``: ``squashed_gaussian`` or ``beta``)."""
@@ -113,7 +152,7 @@ class CoralPolicy(ActorCriticPolicy):
         dim = get_action_dim(self.action_space)
         if self.action_dist_name == "squashed_gaussian":
             # A DiagGaussianDistribution subclass: SB3 builds its head.
-            self.action_dist = SquashedDiagGaussianDistribution(dim)
+            self.action_dist = BoundedSquashedGaussian(dim)
             super()._build(lr_schedule)
             return
         # SB3's _build knows only its own distributions: let it build the
@@ -159,5 +198,8 @@ def deterministic_box_actions(policy: ActorCriticPolicy, latent_pi: torch.Tensor
         return torch.maximum(torch.minimum(out, high), low)
     # The distributions' mode() without building them (no argument checks
     # in an exported graph).
-    a = torch.tanh(out) if name == "squashed_gaussian" else BetaDistribution.mean_from_params(out)
+    if name == "squashed_gaussian":
+        a = torch.tanh(BoundedSquashedGaussian.bounded_mean(out))
+    else:
+        a = BetaDistribution.mean_from_params(out)
     return low + 0.5 * (a + 1.0) * (high - low)

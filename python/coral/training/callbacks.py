@@ -17,7 +17,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
-from coral._sim import World
+from coral._sim import CoralError, World
 from coral.common import atomic
 from coral.config import Config
 from coral.envs.vec_env import CoralVecEnv
@@ -35,6 +35,24 @@ PROGRESS_BASE = [
     "global_step", "stage", "episodes", "ep_rew_mean", "ep_len_mean", "success_rate", "collision_rate",
     "route_completion", "fps", "elapsed_s",
 ]
+
+
+class TrainingDiverged(CoralError):
+    """The policy's parameters stopped being finite numbers."""
+
+
+def divergence(policy: Any, out: Path, step: int) -> TrainingDiverged | None:
+    """The error to raise if an update left any of the policy's parameters
+    not finite (naming the run, the step and the parameters), else None."""
+    import torch
+
+    bad = [name for name, p in policy.named_parameters() if not bool(torch.isfinite(p).all())]
+    if not bad:
+        return None
+    shown = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+    return TrainingDiverged(f"{out}: training diverged by step {step:,}: the policy's {shown} hold NaN or "
+                            f"infinite values; its checkpoints up to step {step:,} are kept in "
+                            f"{out / 'checkpoints'}, none is written after this")
 
 
 def progress_columns(terms: tuple[str, ...]) -> list[str]:
@@ -191,7 +209,11 @@ class CoralCallback(BaseCallback):
         # Checkpoints are written here, between an update and the next
         # rollout, where the rollout buffer is empty: the state to save is
         # the model, the RNGs, the normalizer and the envs, all of which an
-        # exact resume restores.
+        # exact resume restores. An update that left a parameter not finite
+        # stops training here, before anything is saved from it.
+        diverged = divergence(self.model.policy, self.run.out, self.num_timesteps)
+        if diverged is not None:
+            raise diverged
         if self.pending_checkpoint is not None:
             self.save_checkpoint(self.num_timesteps, reason=self.pending_checkpoint)
             self.pending_checkpoint = None

@@ -39,7 +39,7 @@ from coral.envs.actions import DEFAULT_ACTION_SPACE, get_action_space
 from coral.envs.vec_env import ActionSpaceVecEnv, CoralVecEnv
 from coral.systems import VAE_FILE, System, get_system
 from coral.systems.models import MODEL_FILE, NORMALIZE_FILE
-from coral.training.callbacks import STATE_FILE, CoralCallback, truncate_progress
+from coral.training.callbacks import STATE_FILE, CoralCallback, divergence, truncate_progress
 from coral.training.resume import has_resume_state, load_resume_state
 
 
@@ -298,6 +298,14 @@ def train(run: RunSpec) -> Path:
         cb = CallbackList([ExplorationPrior(cfg.ppo.exploration_prior, max(1, round(cfg.ppo.exploration_prior_s / dt)),
                                             get_action_space(cfg.ppo.action_space), cfg.ppo.n_epochs,
                                             cfg.ppo.batch_size, cfg.ppo.max_grad_norm, out), cb])
-    model.learn(total_timesteps=total - model.num_timesteps, callback=cb, reset_num_timesteps=False,
-                tb_log_name="ppo")
+    try:
+        model.learn(total_timesteps=total - model.num_timesteps, callback=cb, reset_num_timesteps=False,
+                    tb_log_name="ppo")
+    except ValueError as e:
+        # A NaN reaching a torch distribution mid-update raises its argument
+        # check's ValueError: say what happened instead.
+        diverged = divergence(model.policy, out, model.num_timesteps)
+        if diverged is None:
+            raise
+        raise diverged from e
     return out / "final"
