@@ -115,7 +115,8 @@ def test_paper_study_expands_into_the_papers_jobs() -> None:
     evals = {j.name for j in jobs if j.kind == "eval"}
     assert evals == ({f"eval-{a}-Town05-seed{k}-fixed" for a in arms for k in range(3)}
                      | {f"eval-coral-{m}-seed{k}-fixed" for m in transfer for k in range(3)}
-                     | {f"eval-{p}-{m}-fixed" for p in ("autopilot", "random") for m in ["Town05", *transfer]})
+                     | {f"eval-{p}-{m}-fixed" for p in ("autopilot", "random", "constant")
+                        for m in ["Town05", *transfer]})
     assert by["vae-train-Town05-latent95"].deps == ("vae-collect-Town05",)
     assert by["train-e2e_ppo-Town05-seed1"].deps == ("vae-train-Town05-latent95",)
     assert "vae/Town05-latent95/vae.pt" in by["train-e2e_ppo-Town05-seed1"].argv
@@ -123,13 +124,15 @@ def test_paper_study_expands_into_the_papers_jobs() -> None:
     assert by["train-coral-Town05-seed0"].deps == ()
     assert by["eval-coral-Town07-seed2-fixed"].deps == ("train-coral-Town05-seed2",)
     assert by["eval-autopilot-Town01-fixed"].deps == ()
+    # the trivial reference: steer 0, throttle 0.5 (coral eval --constant's default)
+    assert by["eval-constant-grid-fixed"].argv[:2] == ("eval", "--constant")
     argv = " ".join(by["train-reward-only-Town05-seed0"].argv)
     assert "--set curriculum.distance_schedule=false" in argv and "--set train.sim_threads=1" in argv
     assert "--set train.lidar_bins=128" in " ".join(by["train-lidar-128-Town05-seed0"].argv)
     assert str(SHARED_MAPS.resolve() / "Town05.xodr") in by["train-coral-Town05-seed0"].argv
     e = by["eval-coral-Town05-seed0-fixed"].argv
     assert e[e.index("--n") + 1] == "100" and e[e.index("--threads") + 1] == "1"
-    assert len(jobs) == 3 + 27 + 27 + 15 + 12
+    assert len(jobs) == 3 + 27 + 27 + 15 + 18
     # dependencies come before their dependents
     seen: set[str] = set()
     for j in jobs:

@@ -31,7 +31,7 @@ from coral.systems import REGISTRY
 STUDY_DIR = DEFAULT_CONFIG.parent / "studies"
 
 #: Policies that need no training, evaluated once per map and list.
-REFERENCES = ("autopilot", "random")
+REFERENCES = ("autopilot", "random", "constant")
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
