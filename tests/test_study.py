@@ -221,6 +221,31 @@ def test_interrupted_train_resumes_and_one_without_checkpoint_starts_over(tmp_pa
     assert rec is not None and "--resume" in rec["command"]
 
 
+def test_status_shows_how_far_running_jobs_have_got(tmp_path: Path) -> None:
+    from coral.studies.jobs import write_record
+
+    st = tmp_path / "st"
+    _run(tmp_path, FakeRunner())
+    jobs = {j.name: j for j in _jobs(tmp_path)}
+    train, ev = jobs["train-coral-compact-seed0"], jobs["eval-coral-grid-seed1-fixed"]
+    for j in (train, ev):
+        write_record(st, j, status="running")
+    (st / train.out / "final" / "model.zip").unlink()
+    (st / train.out / "run.json").write_text('{"total_steps": 8192}')
+    (st / train.out / "progress.csv").write_text("global_step,stage\n2048,0\n6144,2\n")
+    for f in (st / ev.out).glob("*/results.jsonl"):
+        f.unlink()
+    (st / ev.out / "grid").mkdir(parents=True, exist_ok=True)
+    (st / ev.out / "grid" / "results.jsonl").write_text("{}\n{}\n{}\n")
+    (st / ev.out / "summary.json").unlink()
+    text = status_text(st)
+    n = ev.argv[ev.argv.index("--n") + 1]
+    assert any(line.startswith("train-coral-compact-seed0") and line.endswith("6,144 / 8,192 steps (75 %)")
+               for line in text.splitlines()), text
+    assert any(line.startswith("eval-coral-grid-seed1-fixed") and line.endswith(f"3 / {n} episodes")
+               for line in text.splitlines()), text
+
+
 def test_failed_job_blocks_its_dependents_only(tmp_path: Path) -> None:
     r = FakeRunner(fail=["runs/coral-compact-seed1"])
     counts = _run(tmp_path, r)

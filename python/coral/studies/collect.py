@@ -31,8 +31,30 @@ def job_rows(study_dir: Path) -> list[dict[str, Any]]:
         if st != "done" and is_complete(study_dir, j):
             st = "done"
         rows.append({"name": j.name, "status": st, "attempts": int(rec.get("attempts", 0)),
-                     "wall_s": rec.get("wall_s"), "deps": list(j.deps)})
+                     "wall_s": rec.get("wall_s"), "deps": list(j.deps),
+                     "progress": job_progress(study_dir, j) if st == "running" else None})
     return rows
+
+
+def job_progress(study_dir: Path, job: Job) -> str | None:
+    """How far a running job has got, from the files it writes as it goes:
+    a training's last progress.csv step of its run.json budget, an
+    evaluation's results.jsonl episodes of its ``--n``; None before the
+    first of them is written."""
+    out = study_dir / job.out
+    try:
+        if job.kind == "train":
+            total = int(json.loads((out / RUN_FILE).read_text(encoding="utf-8"))["total_steps"])
+            lines = (out / "progress.csv").read_text(encoding="utf-8").splitlines()
+            step = int(float(lines[-1].split(",")[0])) if len(lines) > 1 else 0
+            return f"{step:,} / {total:,} steps ({100 * step // max(total, 1)} %)"
+        if job.kind == "eval" and "--n" in job.argv:
+            n = int(job.argv[job.argv.index("--n") + 1])
+            played = sum(len(f.read_text(encoding="utf-8").splitlines()) for f in out.glob("*/results.jsonl"))
+            return f"{played} / {n} episodes"
+    except (OSError, ValueError, KeyError, IndexError, json.JSONDecodeError):
+        return None  # not written yet, or being replaced: nothing to say
+    return None
 
 
 def wall_summary(rows: list[dict[str, Any]]) -> tuple[float, int, float, list[str]]:
@@ -60,7 +82,8 @@ def status_text(study_dir: Path) -> str:
     lines = [f"{'job':<{w}}  {'status':<8}  {'attempts':>8}  {'wall':>9}"]
     for r in rows:
         wall = "-" if r["wall_s"] is None else f"{r['wall_s']:.0f} s"
-        lines.append(f"{r['name']:<{w}}  {r['status']:<8}  {r['attempts']:>8}  {wall:>9}")
+        lines.append(f"{r['name']:<{w}}  {r['status']:<8}  {r['attempts']:>8}  {wall:>9}"
+                     + (f"  {r['progress']}" if r["progress"] else ""))
     counts = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
     lines.append("")
     lines.append(f"{len(rows)} jobs: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
