@@ -369,12 +369,15 @@ def test_real_tiny_study_on_the_local_pool_then_report_on_the_copy(local_run: Pa
     assert main(["study", "collect", str(local_run), "--into", str(into)]) == 0
     assert not list(into.rglob("model.zip")) and not list(into.rglob("vecnormalize.pkl"))
     inputs = report_inputs(into, tmp_path / "r")
-    assert not inputs["missing"] and len(inputs["factorial"]) == 4 and len(inputs["lidar"]) == 2
+    # 2 arms x 2 seeds, 1 arm x 2 seeds, and each with the 2 reference policies
+    assert not inputs["missing"] and len(inputs["factorial"]) == 6 and len(inputs["lidar"]) == 4
     assert main(["study", "report", str(into), "--out", str(tmp_path / "report")]) == 0
     for t in ("per_stage", "cross_town", "factorial", "lidar"):
         assert (tmp_path / "report" / f"{t}.md").is_file(), t
-    cross = (tmp_path / "report" / "cross_town.md").read_text()
-    assert "autopilot" in cross and "random" in cross and "grid" in cross
+    for t in ("cross_town", "factorial", "lidar"):
+        text = (tmp_path / "report" / f"{t}.md").read_text()
+        assert "autopilot" in text and "random" in text, t
+    assert "grid" in (tmp_path / "report" / "cross_town.md").read_text()
     # a rerun finds everything done and starts nothing
     assert main(["study", "run", str(TINY), "--out", str(local_run), "--quiet"]) == 0
     assert all((read_record(local_run, j) or {})["attempts"] == 1 for j in load_jobs(local_run)[1])

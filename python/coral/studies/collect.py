@@ -130,7 +130,8 @@ def report_inputs(study_dir: Path, out: Path) -> dict[str, Any]:
     """build_report's arguments for a study directory: the per-stage arms'
     runs; the cross-town arms' evaluations on the transfer list (every map)
     with the reference policies'; the factorial and LiDAR arms' evaluations
-    on the training map with the ablation list."""
+    on the training map with the ablation list, with the reference
+    policies' there."""
     doc, jobs = load_jobs(study_dir)
     st = doc["study"]
     rep = st["report"]
@@ -144,7 +145,12 @@ def report_inputs(study_dir: Path, out: Path) -> dict[str, Any]:
 
     def ablation(arms: list[str]) -> list[str]:
         es = [j for j in evals if j.arm in arms and j.map == train_map and j.list == rep["ablation_list"]]
-        return [str(study_dir / j.out) for j in _present(study_dir, es, missing)]
+        found = [str(study_dir / j.out) for j in _present(study_dir, es, missing)]
+        if not found:
+            return []
+        # the reference policies' rows on the same list, as in the cross-town table
+        ref = [j for j in evals if j.arm is None and j.map == train_map and j.list == rep["ablation_list"]]
+        return found + [str(study_dir / j.out) for j in _present(study_dir, ref, missing)]
 
     factorial, lidar = ablation(rep["factorial"]), ablation(rep["lidar"])
     by_name = {j.name: j for j in jobs}
