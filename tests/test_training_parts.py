@@ -303,6 +303,7 @@ TUNED = [
     ("coral-clipinf.toml", "coral.toml", "ppo.clip_reward"),
     ("coral-1env.toml", "coral.toml", "train.n_envs"),
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),
+    ("coral-gamma.toml", "coral-recommended.toml", "ppo.gamma"),
 ]
 
 
