@@ -386,3 +386,25 @@ def test_runs_that_differ_only_in_config_keys_are_two_configurations(tmp_path: P
     assert labels == ["CORAL (ppo.action_dist=beta)", "CORAL (ppo.action_dist=gaussian)"], labels
     seeds = {r["policy"]: r.get("seeds") for r in rows}
     assert seeds["CORAL (ppo.action_dist=gaussian)"] == 2 and seeds["CORAL (ppo.action_dist=beta)"] == 1
+
+
+def test_runs_of_two_config_files_are_labelled_by_the_file_not_its_keys(tmp_path: Path) -> None:
+    """Two tuned configs differ in their keys; the label names the file
+    (the keys would only repeat it), and a key that differs between runs of
+    one file (an arm's `set`) still qualifies it."""
+    srcs = []
+    for name, config, dist, space in (("a", "configs/coral-accel.toml", "gaussian", "steer_accel"),
+                                      ("b", "configs/coral-beta.toml", "beta", "steer_accel"),
+                                      ("c", "configs/coral.toml", "gaussian", "steer_throttle_brake"),
+                                      ("d", "configs/coral.toml", "beta", "steer_throttle_brake")):
+        info = {**run_json(), "config": config}
+        run = make_run(tmp_path / name, info)
+        (run / "config.json").write_text(json.dumps({"ppo": {"action_dist": dist, "action_space": space},
+                                                     "source": config}))
+        ev = make_eval(tmp_path / f"e-{name}", {"grid": successes(50)}, info=info, policy="model")
+        srcs.append(f"{run}:{ev}")
+    build_report(srcs, tmp_path / "rep")
+    rows = json.loads((tmp_path / "rep" / "cross_town.json").read_text())["rows"]
+    assert [r["policy"] for r in rows] == ["CORAL (coral-accel)", "CORAL (coral-beta)",
+                                           "CORAL (coral, ppo.action_dist=gaussian)",
+                                           "CORAL (coral, ppo.action_dist=beta)"]

@@ -312,7 +312,12 @@ def _group_runs(runs: Sequence[Run], check_seeds: bool = True) -> list[tuple[str
         same_system = [f for f in firsts if f.info["system"] == info["system"]]
         differs = {k for k in RUN_FIELDS if k not in ("seed", "system")
                    and len({json.dumps(f.info[k]) for f in same_system}) > 1}
-        differs |= {f"setting:{k}" for k in keys if len({f.settings[k] for f in same_system}) > 1}
+        # A config key qualifies the label where runs of this config file
+        # differ in it (a --set, a study arm's `set`); between two config
+        # files the file's name says it, and the keys would only repeat it.
+        stem = Path(str(info.get("config"))).stem
+        same_file = [f for f in same_system if Path(str(f.info.get("config"))).stem == stem]
+        differs |= {f"setting:{k}" for k in keys if len({f.settings[k] for f in same_file}) > 1}
         seeds = [r.seed for r in g]
         dup = sorted({s for s in seeds if seeds.count(s) > 1})
         if dup and check_seeds:
