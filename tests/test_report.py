@@ -162,6 +162,26 @@ def test_cross_town_groups_seeds_of_one_configuration(tmp_path: Path) -> None:
     assert rows[1]["success_pct"] == 50.0
 
 
+def test_per_seed_table_lists_every_seed_on_every_map_with_its_red_lights(tmp_path: Path) -> None:
+    srcs = []
+    for seed, (g, t) in enumerate(((90, 40), (70, 10))):
+        reds = [result(True, red_encounters=2, red_violations=seed) for _ in range(10)]
+        srcs.append(str(make_eval(tmp_path / f"g{seed}", {"grid": successes(g)[:90] + reds}, run_json(seed=seed))))
+        srcs.append(str(make_eval(tmp_path / f"t{seed}", {"Town01": successes(t)}, run_json(seed=seed))))
+    # one seed only: no row (the cross-town table already shows it), nor the references
+    srcs.append(str(make_eval(tmp_path / "e2e", {"grid": successes(50)}, run_json("e2e_ppo"))))
+    srcs.append(str(make_eval(tmp_path / "auto", {"grid": successes(100)})))
+    build_report(srcs, tmp_path / "rep")
+    rows = json.loads((tmp_path / "rep" / "cross_town_per_seed.json").read_text())["rows"]
+    assert [(r["policy"], r["seed"]) for r in rows] == [("CORAL", 0), ("CORAL", 1)]
+    assert rows[0]["success_pct:grid"] == 100.0 and rows[0]["success_pct:Town01"] == 40.0
+    assert rows[1]["success_pct:grid"] == 80.0 and rows[1]["success_pct:Town01"] == 10.0
+    assert (rows[0]["red_violations"], rows[0]["red_encounters"]) == (0, 20)
+    assert (rows[1]["red_violations"], rows[1]["red_encounters"]) == (10, 20)
+    md = (tmp_path / "rep" / "cross_town_per_seed.md").read_text()
+    assert "| CORAL | 1 | 80 | 10 | 10 / 20 (50 %) |" in md, md
+
+
 # -- ablations -----------------------------------------------------------------------------------
 
 

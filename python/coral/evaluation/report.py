@@ -27,6 +27,8 @@ Tables (each as .md, .csv and .json in the output directory)
 * ``per_stage``: system x stage, from the runs' stage_evals (mid + end
   pooled: 20 episodes per cell at 10 + 10);
 * ``cross_town``: policy x map, from evaluation directories;
+* ``cross_town_per_seed``: P_succ per seed and map of every configuration
+  with several seeds, with the red lights it ran over all maps;
 * ``cross_town_route_kinds``: P_succ per route kind (straight / one turn /
   two+ turns, :mod:`coral.evaluation.route_kinds`) per policy and map, when
   the summaries carry the split (``coral eval`` writes it);
@@ -500,6 +502,46 @@ def cross_town_table(evals: Sequence[Evaluation]) -> Table | None:
     return Table("cross_town", "Transfer across towns", cols, rows, notes)
 
 
+def per_seed_table(evals: Sequence[Evaluation]) -> Table | None:
+    """P_succ of every seed of every trained configuration on every map, and
+    the red lights it ran over all of them: what the cross-town table's
+    means and intervals summarize, seed by seed. None without a
+    configuration of several seeds."""
+    groups = [(label, members) for label, members in _eval_groups(evals) if not members[0].builtin]
+    maps: list[str] = []
+    for _, members in groups:
+        for e in members:
+            maps += [m["map"] for m in e.summary["maps"] if m["map"] not in maps]
+    rows = []
+    for label, members in groups:
+        seeds = sorted({e.run.seed for e in members if e.run is not None})
+        if len(seeds) < 2:
+            continue
+        for seed in seeds:
+            row: dict[str, Any] = {"policy": label, "seed": seed}
+            enc = vio = 0
+            for e in members:
+                if e.run is None or e.run.seed != seed:
+                    continue
+                for m in e.summary["maps"]:
+                    row[f"success_pct:{m['map']}"] = float(m["metrics"]["success_pct"])
+                    enc += int(m["metrics"]["red_encounters"])
+                    vio += int(m["metrics"]["red_violations"])
+            row["red_encounters"], row["red_violations"] = enc, vio
+            row["red_run"] = f"{vio} / {enc} ({100 * vio / enc:.0f} %)" if enc else "—"
+            rows.append(row)
+    if not rows:
+        return None
+    cols = [Column("policy", "Policy", align="left"), Column("seed", "Seed")]
+    cols += [Column(f"success_pct:{m}", f"{m} P_succ (%)", 0) for m in maps]
+    cols += [Column("red_run", "Red lights run (all towns)", data=False),
+             Column("red_encounters", "red_encounters", markdown=False),
+             Column("red_violations", "red_violations", markdown=False)]
+    notes = ["Each trained configuration's seeds one by one, on every map it was evaluated on; red lights: "
+             "violations / encounters summed over those maps."]
+    return Table("cross_town_per_seed", "Success per seed and town", cols, rows, notes)
+
+
 def route_kind_table(evals: Sequence[Evaluation]) -> Table | None:
     """P_succ per route kind (CoRL2017's split) per policy and map, from the
     summaries' ``by_route_kind``; None when no summary has it."""
@@ -833,8 +875,9 @@ def build_report(sources: Sequence[str], out: str | Path, *, factorial: Sequence
             evals.append(x)
     fac = [_as_eval(s, "--factorial") for s in factorial]
     lid = [_as_eval(s, "--lidar") for s in lidar]
-    tables = [t for t in (per_stage_table(runs, config), cross_town_table(evals), route_kind_table(evals),
-                          factorial_table(fac, evals), lidar_table(lid, evals)) if t is not None]
+    tables = [t for t in (per_stage_table(runs, config), cross_town_table(evals), per_seed_table(evals),
+                          route_kind_table(evals), factorial_table(fac, evals), lidar_table(lid, evals))
+              if t is not None]
     curve_runs = runs + [e.run for e in (*fac, *lid) if e.run is not None and e.run.path != e.path]
     if not tables and not any((r.path / PROGRESS).is_file() for r in curve_runs):
         raise ConfigError("nothing to report: no stage evaluations, evaluation directories or progress.csv in "
