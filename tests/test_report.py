@@ -308,7 +308,7 @@ def make_eval_results(d: Path, outcomes: list[bool], info: dict[str, Any] | None
 
 
 def test_factorial_mcnemar_per_seed_and_reference_rows(tmp_path: Path) -> None:
-    from coral.evaluation.stats import iqm, mcnemar_exact_p, pooled_mcnemar_p, Paired, wilson_interval
+    from coral.evaluation.stats import Paired, bootstrap_ci, iqm, mcnemar_exact_p, pooled_mcnemar_p, wilson_interval
 
     n = 20
     full = {0: [True] * 18 + [False] * 2, 1: [True] * 16 + [False] * 4, 2: [True] * 20}
@@ -336,6 +336,10 @@ def test_factorial_mcnemar_per_seed_and_reference_rows(tmp_path: Path) -> None:
     assert rows["Full (CORAL)"]["p_mcnemar_pooled"] == "ref."
     # IQM of the per-seed P_succ (90, 80, 100): (80 + 4*90 + 100) / 6; Wilson of the pooled count.
     assert rows["Full (CORAL)"]["success_iqm"] == pytest.approx(iqm([90.0, 80.0, 100.0]))
+    # and its percentile bootstrap over the seeds, inside the seeds' range
+    boot = bootstrap_ci([90.0, 80.0, 100.0], statistic="iqm")
+    assert (rows["Full (CORAL)"]["success_iqm_low"], rows["Full (CORAL)"]["success_iqm_high"]) == (boot.low, boot.high)
+    assert boot.low is not None and boot.high is not None and 80.0 <= boot.low < boot.high <= 100.0
     w = wilson_interval(s_full, 3 * n).pct()
     assert w is not None and rows["Full (CORAL)"]["success_wilson_low"] == pytest.approx(w[0])
     # The reference row: constant 0.5 against each Full seed.

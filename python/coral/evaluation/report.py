@@ -66,7 +66,8 @@ from coral.common.atomic import write_text
 from coral.evaluation.runs import RUN_FILE, SUMMARY_FILE, metric_columns, read_jsonl
 from coral.evaluation.metrics import COLUMNS, MeanCI, fisher_exact_p, mean_ci, summarize
 from coral.evaluation.route_kinds import ROUTE_KIND_LABELS, ROUTE_KINDS
-from coral.evaluation.stats import Paired, PairingError, iqm, mcnemar_exact_p, pair_results, pooled_mcnemar_p, wilson_interval
+from coral.evaluation.stats import (Paired, PairingError, bootstrap_ci, mcnemar_exact_p, pair_results,
+                                    pooled_mcnemar_p, wilson_interval)
 from coral.evaluation.stage_evals import STAGE_EVALS
 from coral.evaluation.tables import Column, Table, format_p
 
@@ -357,9 +358,14 @@ def _success_stats(successes: int, episodes: int, per_seed: Sequence[float | Non
     """Wilson interval of the pooled success count, IQM of the per-seed
     success rates (None for one seed)."""
     w = wilson_interval(successes, episodes).pct()
-    return {"success_wilson": f"{w[0]:.1f}–{w[1]:.1f}" if w else None,
-            "success_wilson_low": w[0] if w else None, "success_wilson_high": w[1] if w else None,
-            "success_iqm": iqm(per_seed) if len(per_seed) > 1 else None}
+    out = {"success_wilson": f"{w[0]:.1f}–{w[1]:.1f}" if w else None,
+           "success_wilson_low": w[0] if w else None, "success_wilson_high": w[1] if w else None,
+           "success_iqm": None, "success_iqm_ci": None, "success_iqm_low": None, "success_iqm_high": None}
+    if len(per_seed) > 1:
+        b = bootstrap_ci(per_seed, statistic="iqm")
+        out.update(success_iqm=b.estimate, success_iqm_low=b.low, success_iqm_high=b.high,
+                   success_iqm_ci=f"{b.low:.1f}–{b.high:.1f}" if b.low is not None and b.high is not None else None)
+    return out
 
 
 def _wilson_columns() -> list[Column]:
@@ -368,8 +374,10 @@ def _wilson_columns() -> list[Column]:
             Column("success_wilson_high", "success_wilson_high", markdown=False)]
 
 
-def _iqm_column() -> Column:
-    return Column("success_iqm", "P_succ IQM", 1)
+def _iqm_columns() -> list[Column]:
+    return [Column("success_iqm", "P_succ IQM", 1), Column("success_iqm_ci", "IQM 95 % CI (bootstrap)", data=False),
+            Column("success_iqm_low", "success_iqm_low", markdown=False),
+            Column("success_iqm_high", "success_iqm_high", markdown=False)]
 
 
 _SEED_NOTE = ("With several seeds per configuration a cell gives the mean over seeds ± the half-width of its 95 % "
@@ -377,7 +385,9 @@ _SEED_NOTE = ("With several seeds per configuration a cell gives the mean over s
               "percentile bootstrap, which cannot reach beyond the observed values and under-covers at 3–5 seeds); "
               "red lights: mean encounters/violations per seed; Episodes counts all seeds' episodes. P_succ IQM: "
               "interquartile mean of the per-seed P_succ (Agarwal et al. 2021), the middle 50 % with fractional "
-              "weights at the quartiles (3 seeds: (x₁ + 4x₂ + x₃)/6; 4 seeds: (x₂ + x₃)/2).")
+              "weights at the quartiles (3 seeds: (x₁ + 4x₂ + x₃)/6; 4 seeds: (x₂ + x₃)/2), with its 95 % "
+              "percentile-bootstrap interval over the seeds (10,000 resamples, as rliable reports it; it "
+              "cannot reach beyond the seeds' own range).")
 
 _WILSON_NOTE = ("P_succ 95 % CI (Wilson): Wilson score interval of the cell's successes over its episodes (%); with "
                 "several seeds the episodes are pooled, so it reflects episode sampling only, not how much the "
@@ -414,7 +424,7 @@ def per_stage_table(runs: Sequence[Run], config: str | Path | None = None) -> Ta
     cols += [Column("episodes", "Episodes"), Column("successes", "successes", markdown=False)]
     cols += _wilson_columns()
     if multi:
-        cols += [Column("seeds", "Seeds"), _iqm_column()]
+        cols += [Column("seeds", "Seeds"), *_iqm_columns()]
     notes = ["Each cell pools the episodes recorded during training at that stage (10 at its midpoint, 10 after "
              "its completion: RUN/stage_evals/stage{k}_{mid,end}.jsonl). P_off uses the stage's own off-route "
              "criterion, so it compares methods within a stage, not stages with each other."]
@@ -486,7 +496,7 @@ def cross_town_table(evals: Sequence[Evaluation]) -> Table | None:
              Column("successes", "successes", markdown=False)]
     cols += _wilson_columns()
     if multi:
-        cols += [Column("seeds", "Seeds"), _iqm_column()]
+        cols += [Column("seeds", "Seeds"), *_iqm_columns()]
     cols.append(Column("reference", "reference", markdown=False))
     stages = sorted({str(e.summary.get("stage")) for e in evals})
     notes = [f"Every mission at the stage-{'/'.join(stages)} setting; rates in %, e_lat in m, red lights as "
@@ -726,7 +736,7 @@ def _ablation_columns(ref: str, multi: bool) -> list[Column]:
     cols += [Column("episodes", "Episodes"), Column("successes", "successes", markdown=False)]
     cols += _wilson_columns()
     if multi:
-        cols += [Column("seeds", "Seeds"), _iqm_column()]
+        cols += [Column("seeds", "Seeds"), *_iqm_columns()]
     cols.append(Column("reference", "reference", markdown=False))
     return cols
 
