@@ -343,12 +343,17 @@ def test_collect_only_copies_the_matching_jobs_and_refuses_a_pattern_that_matche
 
 
 def _results(study_dir: Path) -> dict[str, object]:
-    """Each eval's results.jsonl and each train's run.json (no timing fields in either)."""
+    """Each eval's results.jsonl and each train's run.json (no timing fields
+    in either), less the checkout's git state, which says when the job ran
+    (an edit between two runs in a working copy), not what it computed."""
     out: dict[str, object] = {}
     for j in load_jobs(study_dir)[1]:
         d = study_dir / j.out
         if j.kind == "train":
-            out[j.name] = json.loads((d / "run.json").read_text())
+            run = json.loads((d / "run.json").read_text())
+            for key in ("commit", "dirty"):
+                run["provenance"].pop(key)
+            out[j.name] = run
         else:
             out[j.name] = sorted((p.parent.name, p.read_text()) for p in d.glob("*/results.jsonl"))
     return out
