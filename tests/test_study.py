@@ -16,6 +16,7 @@ import pytest
 
 from coral._sim import ConfigError
 from coral.cli import main
+from coral.evaluation.metrics import summarize
 from coral.studies.collect import collect, report_inputs, status_text, wall_summary
 from coral.studies.driver import run_study
 from coral.studies.jobs import DONE_FILES, Job, expand, load_jobs, read_record
@@ -55,6 +56,31 @@ def test_minimal_study_loads(tmp_path: Path) -> None:
     s = load_study(_write(tmp_path, MINIMAL))
     assert [a.name for a in s.arms] == ["a"] and s.lists[0].stage == 4 and s.lists[0].envs == 2
     assert [j.name for j in expand(s)] == ["train-a-grid-seed0", "eval-a-grid-seed0-fixed"]
+
+
+def test_stage_references_feed_the_per_stage_table(tmp_path: Path) -> None:
+    study = _write(tmp_path, MINIMAL.replace("[eval.lists.fixed]", "[eval]\nreferences = [\"autopilot\"]\n"
+                                             "stage_references = 4\n[eval.lists.fixed]"))
+    jobs = expand(load_study(study))
+    refs = [j for j in jobs if j.name.startswith("eval-autopilot-grid-stage")]
+    assert [j.list for j in refs] == [f"stage{k}" for k in range(5)]
+    st = tmp_path / "st"
+    run_study(load_study(study), st, LocalPool(2, FakeRunner()))
+    for j in [*refs, *(j for j in jobs if j.name == "eval-autopilot-grid-fixed")]:  # what coral eval writes
+        (st / j.out / "summary.json").write_text(json.dumps(
+            {"policy": "autopilot", "stage": int(j.list[-1]) if j in refs else 4,
+             "maps": [{"map": "grid", "spec": "grid", "world": "grid-0", "list_sha256": j.list,
+                       "metrics": summarize([{"seed": 1, "reason": "goal", "steps": 10, "success": True,
+                                              "collision": False, "d0_m": 20.0, "d_final_m": 1.0,
+                                              "route_completion": 1.0, "mean_lateral_m": 0.1,
+                                              "lane_invasions": 0, "off_route_steps": 0, "red_encounters": 0,
+                                              "red_violations": 0, "map": "grid-0", "episode_seed": 1}] * 4)}]}))
+    inputs = report_inputs(st, tmp_path / "r")
+    assert inputs["stage_references"] == [str(st / j.out) for j in refs]
+    assert not any("-stage" in Path(x).name for x in inputs["sources"] + inputs["factorial"] + inputs["lidar"])
+    with pytest.raises(ConfigError, match="stage_references"):
+        load_study(_write(tmp_path, MINIMAL.replace("[eval.lists.fixed]", "[eval]\nstage_references = 4\n"
+                                                     "[eval.lists.fixed]")))
 
 
 @pytest.mark.parametrize("change, field", [
@@ -116,7 +142,8 @@ def test_paper_study_expands_into_the_papers_jobs() -> None:
     assert evals == ({f"eval-{a}-Town05-seed{k}-fixed" for a in arms for k in range(3)}
                      | {f"eval-coral-{m}-seed{k}-fixed" for m in transfer for k in range(3)}
                      | {f"eval-{p}-{m}-fixed" for p in ("autopilot", "random", "constant")
-                        for m in ["Town05", *transfer]})
+                        for m in ["Town05", *transfer]}
+                     | {f"eval-{p}-Town05-stage{k}" for p in ("autopilot", "random", "constant") for k in range(5)})
     assert by["vae-train-Town05-latent95"].deps == ("vae-collect-Town05",)
     assert by["train-e2e_ppo-Town05-seed1"].deps == ("vae-train-Town05-latent95",)
     assert "vae/Town05-latent95/vae.pt" in by["train-e2e_ppo-Town05-seed1"].argv
@@ -132,7 +159,11 @@ def test_paper_study_expands_into_the_papers_jobs() -> None:
     assert str(SHARED_MAPS.resolve() / "Town05.xodr") in by["train-coral-Town05-seed0"].argv
     e = by["eval-coral-Town05-seed0-fixed"].argv
     assert e[e.index("--n") + 1] == "100" and e[e.index("--threads") + 1] == "1"
-    assert len(jobs) == 3 + 27 + 27 + 15 + 18
+    assert len(jobs) == 3 + 27 + 27 + 15 + 18 + 15
+    # the per-stage table's references: each policy at each stage in the training town
+    st = by["eval-constant-Town05-stage3"].argv
+    assert st[st.index("--stage") + 1] == "3" and st[st.index("--n") + 1] == "20"
+    assert st[st.index("--maps") + 1] == str(SHARED_MAPS.resolve() / "Town05.xodr")
     # dependencies come before their dependents
     seen: set[str] = set()
     for j in jobs:

@@ -397,8 +397,11 @@ _WILSON_NOTE = ("P_succ 95 % CI (Wilson): Wilson score interval of the cell's su
 # -- tables ---------------------------------------------------------------------------
 
 
-def per_stage_table(runs: Sequence[Run], config: str | Path | None = None) -> Table | None:
-    """The paper's per-stage comparison from the runs' stage evaluations."""
+def per_stage_table(runs: Sequence[Run], config: str | Path | None = None,
+                    references: Sequence[Evaluation] = ()) -> Table | None:
+    """The paper's per-stage comparison from the runs' stage evaluations,
+    with the reference policies' evaluations at each stage's setting
+    (``references``: run-less evaluations of one map, each at one stage)."""
     from coral.evaluation.protocol import load_stages
 
     try:
@@ -418,6 +421,12 @@ def per_stage_table(runs: Sequence[Run], config: str | Path | None = None) -> Ta
             rows.append({"system": label, "stage": stage, "stage_k": k, **_metric_cells(sums)})
     if not rows:
         return None
+    for e in references:  # in the order given: the study's, policy by policy
+        k = int(e.summary["stage"])
+        lo_hi = ranges.get(k)
+        stage = f"{k} ({lo_hi[0]:g}–{lo_hi[1]:g} m)" if lo_hi else str(k)
+        rows.append({"system": e.policy, "stage": stage, "stage_k": k,
+                     **_metric_cells([m["metrics"] for m in e.summary["maps"]])})
     cols = [Column("system", "Method", align="left"), Column("stage", "Stage (route distance)", align="left"),
             Column("stage_k", "stage", markdown=False)]
     cols += [c for c in metric_columns(with_comp=False, with_counts=False)]
@@ -428,6 +437,10 @@ def per_stage_table(runs: Sequence[Run], config: str | Path | None = None) -> Ta
     notes = ["Each cell pools the episodes recorded during training at that stage (10 at its midpoint, 10 after "
              "its completion: RUN/stage_evals/stage{k}_{mid,end}.jsonl). P_off uses the stage's own off-route "
              "criterion, so it compares methods within a stage, not stages with each other."]
+    if references:
+        names = ", ".join(dict.fromkeys(e.policy for e in references))
+        notes.append(_REFERENCE_NOTE.format(names=names) + " Their rows: a list of their own at each stage's "
+                     "setting in the training town (" + ", ".join(str(e.path) for e in references) + ").")
     notes.append(_WILSON_NOTE)
     if multi:
         notes.append(_SEED_NOTE)
@@ -871,7 +884,8 @@ def learning_curves(runs: Sequence[Run], out: Path) -> list[Path]:
 
 
 def build_report(sources: Sequence[str], out: str | Path, *, factorial: Sequence[str] = (),
-                 lidar: Sequence[str] = (), config: str | Path | None = None) -> list[Path]:
+                 lidar: Sequence[str] = (), config: str | Path | None = None,
+                 stage_references: Sequence[str] = ()) -> list[Path]:
     """Writes every table the inputs allow into ``out`` (see the module
     docstring) and returns the written paths."""
     out = Path(out)
@@ -885,7 +899,8 @@ def build_report(sources: Sequence[str], out: str | Path, *, factorial: Sequence
             evals.append(x)
     fac = [_as_eval(s, "--factorial") for s in factorial]
     lid = [_as_eval(s, "--lidar") for s in lidar]
-    tables = [t for t in (per_stage_table(runs, config), cross_town_table(evals), per_seed_table(evals),
+    stage_refs = [_as_eval(s, "stage reference") for s in stage_references]
+    tables = [t for t in (per_stage_table(runs, config, stage_refs), cross_town_table(evals), per_seed_table(evals),
                           route_kind_table(evals), factorial_table(fac, evals), lidar_table(lid, evals))
               if t is not None]
     curve_runs = runs + [e.run for e in (*fac, *lid) if e.run is not None and e.run.path != e.path]

@@ -153,6 +153,9 @@ def report_inputs(study_dir: Path, out: Path) -> dict[str, Any]:
         return found + [str(study_dir / j.out) for j in _present(study_dir, ref, missing)]
 
     factorial, lidar = ablation(rep["factorial"]), ablation(rep["lidar"])
+    stage_refs = [str(study_dir / j.out) for j in _present(
+        study_dir, [j for j in evals if j.arm is None and j.map == train_map and str(j.list).startswith("stage")
+                    and j.list not in {lst["name"] for lst in st["lists"]}], missing)]
     by_name = {j.name: j for j in jobs}
 
     def with_run(e: Job) -> str:
@@ -174,7 +177,7 @@ def report_inputs(study_dir: Path, out: Path) -> dict[str, Any]:
         copies = [study_dir / j.out / "config.toml" for j in trains if j.arm == first]
         config = next((str(c) for c in copies if c.is_file()), None)
     return {"sources": sources, "factorial": factorial, "lidar": lidar, "config": config,
-            "missing": sorted(set(missing))}
+            "stage_references": stage_refs, "missing": sorted(set(missing))}
 
 
 def study_report(study_dir: Path, out: Path) -> list[Path]:
@@ -184,7 +187,7 @@ def study_report(study_dir: Path, out: Path) -> list[Path]:
         print(f"coral study report: {len(inputs['missing'])} job(s) not finished, left out: "
               + ", ".join(inputs["missing"]), file=sys.stderr)
     return build_report(inputs["sources"], out, factorial=inputs["factorial"], lidar=inputs["lidar"],
-                        config=inputs["config"])
+                        config=inputs["config"], stage_references=inputs["stage_references"])
 
 
 # -- collect ------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ from typing import Any, Callable, Sequence
 from coral._sim import ConfigError
 from coral.common import atomic
 from coral.evaluation.runs import map_label
-from coral.studies.spec import Study
+from coral.studies.spec import EvalList, Study
 
 JOBS_DIR = "jobs"
 JOB_FILE = "job.json"
@@ -156,6 +156,18 @@ def expand(study: Study) -> list[Job]:
             jobs.append(Job(f"eval-{policy}-{ml}-{lst.name}", "eval",
                             ("eval", f"--{policy}", *_eval_args(spec, lst, study.arms[0].config, out)), out,
                             map=ml, list=lst.name, policy=policy))
+    if study.stage_references:
+        # The per-stage table's reference rows: each policy at each stage's
+        # setting in the training town, on a list of its own per stage.
+        ml = map_label(study.map)
+        base = study.lists[0]
+        for policy in study.references:
+            for k in range(5):
+                lst = EvalList(f"stage{k}", study.stage_references, base.seed, k, min(study.stage_references, 16))
+                out = f"evals/{policy}-{ml}-stage{k}"
+                jobs.append(Job(f"eval-{policy}-{ml}-stage{k}", "eval",
+                                ("eval", f"--{policy}", *_eval_args(study.map, lst, study.arms[0].config, out)), out,
+                                map=ml, list=lst.name, policy=policy))
     names = [j.name for j in jobs]
     assert len(set(names)) == len(names), "job names must be unique"  # arm and list names are checked
     return jobs

@@ -111,6 +111,9 @@ class Study:
     #: Total environment steps of every arm (None: each config's train.total_steps).
     total_steps: int | None = None
     source: str = ""
+    #: Episodes each reference policy plays at each curriculum stage's
+    #: setting in the training town, for the per-stage table (0: none).
+    stage_references: int = 0
 
     def arm(self, name: str) -> Arm:
         for a in self.arms:
@@ -129,7 +132,7 @@ class Study:
 
 _TOP = {"name", "map", "seeds", "total_steps", "set", "arm", "eval", "vae", "report"}
 _ARM = {"name", "system", "config", "set", "vae_latent"}
-_EVAL = {"lists", "transfer", "references"}
+_EVAL = {"lists", "transfer", "references", "stage_references"}
 _LIST = {"n", "seed", "stage", "envs", "traffic"}
 _TRANSFER = {"arms", "maps", "list"}
 _VAE = {"frames", "seed", "max_epochs"}
@@ -318,6 +321,13 @@ def load_study(path: str | Path) -> Study:
     for ref in references:
         if ref not in REFERENCES:
             raise ev.error("references", f"{ref!r}: expected some of {', '.join(REFERENCES)}")
+    stage_refs = ev.get("stage_references", "int", 0)
+    if stage_refs < 0:
+        raise ev.error("stage_references", "episodes per stage, >= 0 (0: no per-stage reference rows)")
+    if stage_refs and not references:
+        raise ev.error("stage_references", "needs eval.references: the policies to play")
+    if stage_refs and list_names & {f"stage{k}" for k in range(5)}:
+        raise ev.error("stage_references", "its lists are named stage0..stage4: rename the eval list of that name")
     transfer = None
     if ev.has("transfer"):
         tr = ev.sub("transfer", _TRANSFER)
@@ -348,4 +358,4 @@ def load_study(path: str | Path) -> Study:
     if report.ablation_list not in list_names:
         raise rr.error("ablation_list", f"no list named {report.ablation_list!r}")
     return Study(name, train_map, list(seeds), arms, lists, transfer, list(references), vae, report, total,
-                 str(p.resolve()))
+                 str(p.resolve()), stage_refs)
