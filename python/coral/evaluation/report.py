@@ -408,6 +408,11 @@ def per_stage_table(runs: Sequence[Run], config: str | Path | None = None,
         ranges = {k: (s["d_min_m"], s["d_max_m"]) for k, s in enumerate(load_stages(config))}
     except ConfigError:
         ranges = {}
+
+    def stage_label(k: int) -> str:
+        lo_hi = ranges.get(k)
+        return f"{k} ({lo_hi[0]:g}–{lo_hi[1]:g} m)" if lo_hi else str(k)
+
     rows = []
     multi = False
     for label, group in _group_runs(runs):
@@ -416,16 +421,12 @@ def per_stage_table(runs: Sequence[Run], config: str | Path | None = None,
         for k in stages:
             sums = [summarize(b[k]) for b in by_run if k in b]
             multi |= len(sums) > 1
-            lo_hi = ranges.get(k)
-            stage = f"{k} ({lo_hi[0]:g}–{lo_hi[1]:g} m)" if lo_hi else str(k)
-            rows.append({"system": label, "stage": stage, "stage_k": k, **_metric_cells(sums)})
+            rows.append({"system": label, "stage": stage_label(k), "stage_k": k, **_metric_cells(sums)})
     if not rows:
         return None
     for e in references:  # in the order given: the study's, policy by policy
         k = int(e.summary["stage"])
-        lo_hi = ranges.get(k)
-        stage = f"{k} ({lo_hi[0]:g}–{lo_hi[1]:g} m)" if lo_hi else str(k)
-        rows.append({"system": e.policy, "stage": stage, "stage_k": k,
+        rows.append({"system": e.policy, "stage": stage_label(k), "stage_k": k,
                      **_metric_cells([m["metrics"] for m in e.summary["maps"]])})
     cols = [Column("system", "Method", align="left"), Column("stage", "Stage (route distance)", align="left"),
             Column("stage_k", "stage", markdown=False)]

@@ -153,9 +153,11 @@ def report_inputs(study_dir: Path, out: Path) -> dict[str, Any]:
         return found + [str(study_dir / j.out) for j in _present(study_dir, ref, missing)]
 
     factorial, lidar = ablation(rep["factorial"]), ablation(rep["lidar"])
-    stage_refs = [str(study_dir / j.out) for j in _present(
-        study_dir, [j for j in evals if j.arm is None and j.map == train_map and str(j.list).startswith("stage")
-                    and j.list not in {lst["name"] for lst in st["lists"]}], missing)]
+    # A reference evaluation on none of the study's lists is one of its
+    # per-stage lists (eval.stage_references).
+    lists = {lst["name"] for lst in st["lists"]}
+    stage_refs = [str(study_dir / j.out)
+                  for j in _present(study_dir, [j for j in evals if j.arm is None and j.list not in lists], missing)]
     by_name = {j.name: j for j in jobs}
 
     def with_run(e: Job) -> str:

@@ -149,24 +149,18 @@ def expand(study: Study) -> list[Job]:
     ref_maps = [(study.map, lst) for lst in study.lists]
     if study.transfer is not None:
         ref_maps += [(tm, study.list_named(study.transfer.list)) for tm in study.transfer.maps]
-    for policy in study.references:
-        for spec, lst in ref_maps:
-            ml = map_label(spec)
-            out = f"evals/{policy}-{ml}-{lst.name}"
-            jobs.append(Job(f"eval-{policy}-{ml}-{lst.name}", "eval",
-                            ("eval", f"--{policy}", *_eval_args(spec, lst, study.arms[0].config, out)), out,
-                            map=ml, list=lst.name, policy=policy))
-    if study.stage_references:
-        # The per-stage table's reference rows: each policy at each stage's
-        # setting in the training town, on a list of its own per stage.
-        ml = map_label(study.map)
-        base = study.lists[0]
+    # The per-stage table's reference rows: each policy at each stage's
+    # setting in the training town, on a list of its own per stage.
+    n = study.stage_references
+    stage_maps = [(study.map, EvalList(f"stage{k}", n, study.lists[0].seed, k, min(n, 16)))
+                  for k in range(5)] if n else []
+    for group in (ref_maps, stage_maps):
         for policy in study.references:
-            for k in range(5):
-                lst = EvalList(f"stage{k}", study.stage_references, base.seed, k, min(study.stage_references, 16))
-                out = f"evals/{policy}-{ml}-stage{k}"
-                jobs.append(Job(f"eval-{policy}-{ml}-stage{k}", "eval",
-                                ("eval", f"--{policy}", *_eval_args(study.map, lst, study.arms[0].config, out)), out,
+            for spec, lst in group:
+                ml = map_label(spec)
+                out = f"evals/{policy}-{ml}-{lst.name}"
+                jobs.append(Job(f"eval-{policy}-{ml}-{lst.name}", "eval",
+                                ("eval", f"--{policy}", *_eval_args(spec, lst, study.arms[0].config, out)), out,
                                 map=ml, list=lst.name, policy=policy))
     names = [j.name for j in jobs]
     assert len(set(names)) == len(names), "job names must be unique"  # arm and list names are checked
