@@ -121,6 +121,15 @@ def test_an_eval_list_with_traffic_evaluates_in_it(tmp_path: Path) -> None:
     assert traffic_table(args.traffic) == s.lists[0].traffic, "coral eval reads back the list's table"
 
 
+def test_traffic_study_evaluates_on_the_simulators_benchmark_traffic() -> None:
+    from coral.evaluation.autopilot import TRAFFIC_CHECK
+
+    s = load_study(STUDY_DIR / "traffic.toml")
+    (bench,) = [lst for lst in s.lists if lst.traffic]
+    assert bench.traffic == TRAFFIC_CHECK, "coral-traffic v1 is TrafficConfig::benchmark()"
+    assert (bench.stage, bench.n) == (4, 100)
+
+
 @needs_maps
 @pytest.mark.parametrize("name", sorted(p.name for p in STUDY_DIR.glob("*.toml")))
 def test_every_shipped_study_file_loads_and_expands(name: str) -> None:

@@ -656,6 +656,14 @@ fn default_config() -> String {
     serde_json::to_string_pretty(&EnvConfig::default()).expect("config serializes")
 }
 
+/// coral-traffic v1's traffic (`TrafficConfig::benchmark()`, the densities
+/// the autopilot is checked in) as JSON: Python's
+/// `coral.evaluation.autopilot.TRAFFIC_CHECK` is read from it.
+#[pyfunction]
+fn benchmark_traffic() -> String {
+    serde_json::to_string(&coral_sim::traffic::TrafficConfig::benchmark()).expect("traffic config serializes")
+}
+
 /// Parses and checks an environment config (JSON) as `BatchEnv` would, so
 /// that a tool can refuse a bad one before it writes anything.
 #[pyfunction]
@@ -676,6 +684,7 @@ fn _sim(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(observation_layout, m)?)?;
     m.add_function(wrap_pyfunction!(default_config, m)?)?;
     m.add_function(wrap_pyfunction!(check_config, m)?)?;
+    m.add_function(wrap_pyfunction!(benchmark_traffic, m)?)?;
     m.add_function(wrap_pyfunction!(_after_fork_in_child, m)?)?;
     m.add_function(wrap_pyfunction!(derive_seed, m)?)?;
     m.add_function(wrap_pyfunction!(collision_kinds, m)?)?;

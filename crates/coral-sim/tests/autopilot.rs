@@ -17,6 +17,8 @@
 //! rear-ending the standing ego) are printed, not ruled out. Every town is
 //! driven and printed before a miss fails the test.
 
+mod carla;
+
 use std::sync::Arc;
 
 use coral_sim::agents::AutopilotParams;
@@ -66,21 +68,9 @@ fn autopilot_reaches_the_goal_on_every_builtin_town() {
     }
 }
 
-/// The shared CARLA towns, `../shared/maps/carla` beside the repository.
-fn carla_dir() -> Option<std::path::PathBuf> {
-    let d = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/maps/carla");
-    d.is_dir().then_some(d)
-}
-
 #[test]
 fn autopilot_reaches_the_goal_on_every_shared_carla_town() {
-    let Some(dir) = carla_dir() else {
-        eprintln!("SKIPPED: ../shared/maps/carla is absent");
-        return;
-    };
-    for town in ["Town01", "Town02", "Town05", "Town06", "Town07"] {
-        let path = dir.join(format!("{town}.xodr"));
-        let w = World::from_xodr(&path, &Default::default()).unwrap();
+    for (town, w) in carla::towns() {
         let eps = drive(w, 100);
         let ok = eps.iter().filter(|e| e.success).count();
         let encounters: u32 = eps.iter().map(|e| e.red_encounters).sum();
@@ -150,13 +140,8 @@ fn autopilot_reaches_the_goal_in_traffic_on_every_builtin_town() {
 
 #[test]
 fn autopilot_reaches_the_goal_in_traffic_on_every_shared_carla_town() {
-    let Some(dir) = carla_dir() else {
-        eprintln!("SKIPPED: ../shared/maps/carla is absent");
-        return;
-    };
     let mut missed = Vec::new();
-    for town in ["Town01", "Town02", "Town05", "Town06", "Town07"] {
-        let w = World::from_xodr(&dir.join(format!("{town}.xodr")), &Default::default()).unwrap();
+    for (town, w) in carla::towns() {
         missed.extend(check_in_traffic(town, &drive_in(w, 200, TrafficConfig::benchmark())));
     }
     assert!(missed.is_empty(), "{missed:#?}");

@@ -1,5 +1,7 @@
 //! Routes and episodes on every built-in town at every curriculum distance.
 
+mod carla;
+
 use rayon::prelude::*;
 
 use coral_sim::episode::EpisodeSampler;
@@ -51,13 +53,7 @@ fn routes_at_every_stage_distance_on_every_preset() {
 
 #[test]
 fn routes_at_every_stage_distance_on_every_shared_carla_town() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/maps/carla");
-    if !dir.is_dir() {
-        eprintln!("SKIPPED: ../shared/maps/carla is absent");
-        return;
-    }
-    for town in ["Town01", "Town02", "Town05", "Town06", "Town07"] {
-        let w = World::from_xodr(&dir.join(format!("{town}.xodr")), &Default::default()).unwrap();
+    for (town, w) in carla::towns() {
         check_routes(town, &w, 200);
     }
 }

@@ -2,6 +2,8 @@
 //! autopilot ego on every built-in preset and every shared CARLA town, and
 //! no two NPC bodies ever overlap.
 
+mod carla;
+
 use std::sync::Arc;
 
 use coral_sim::agents::AutopilotParams;
@@ -77,18 +79,8 @@ fn no_npc_overlaps_on_the_built_in_towns() {
 
 #[test]
 fn no_npc_overlaps_on_the_shared_carla_towns() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/maps/carla");
-    if !dir.is_dir() {
-        eprintln!("SKIPPED: ../shared/maps/carla is absent");
-        return;
-    }
-    for town in ["Town01", "Town02", "Town05", "Town06", "Town07"] {
-        let path = dir.join(format!("{town}.xodr"));
-        if !path.is_file() {
-            eprintln!("SKIPPED: {} is absent", path.display());
-            continue;
-        }
-        let o = drive(town, Arc::new(World::from_xodr(&path, &Default::default()).unwrap()));
+    for (town, w) in carla::towns() {
+        let o = drive(town, Arc::new(w));
         check(town, &o);
     }
 }

@@ -6,6 +6,8 @@
 //! LiDAR's agent culling (commit 39126ae), on the default town and, where
 //! the shared CARLA maps are present, on Town05.
 
+mod carla;
+
 use std::sync::Arc;
 
 use coral_sim::agents::AutopilotParams;
@@ -75,11 +77,7 @@ fn traffic_on_the_default_town_is_unchanged() {
 
 #[test]
 fn traffic_on_town05_is_unchanged() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/maps/carla/Town05.xodr");
-    if !path.is_file() {
-        eprintln!("SKIPPED: ../shared/maps/carla/Town05.xodr is absent");
-        return;
-    }
+    let Some(path) = carla::path("Town05") else { return };
     let got = fingerprint(World::from_xodr(&path, &Default::default()).unwrap(), 2);
     eprintln!("Town05 traffic fingerprint: {got:#018x}");
     assert_eq!(got, PINNED_TOWN05, "the traffic changed");

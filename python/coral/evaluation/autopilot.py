@@ -8,7 +8,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from coral._sim import BatchEnv, World
+from coral._sim import BatchEnv, World, benchmark_traffic, default_config
 from coral.evaluation.protocol import eval_config
 from coral.evaluation.metrics import summarize
 from coral.common.progress import Progress
@@ -23,14 +23,18 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-#: The traffic the autopilot is checked in (``TrafficConfig::benchmark()`` in the simulator;
-#: ``crates/coral-sim/tests/autopilot.rs``), coral-traffic v1's densities:
+#: The traffic the autopilot is checked in, coral-traffic v1's densities:
+#: the fields of the simulator's ``TrafficConfig::benchmark()`` (the table
+#: ``crates/coral-sim/tests/autopilot.rs`` checks the autopilot in) that
+#: differ from the defaults, read from it so the two cannot drift apart:
 #: 10 NPC vehicles per km of driving lane, 20 parked per km of kerb (where the
 #: map has kerb lanes: Town05, Town07), a stalled vehicle on the route in 30 %
 #: of episodes, 10 pedestrians per km of sidewalk, each crossing mid-block
 #: 0.1 times a minute.
-TRAFFIC_CHECK: dict[str, float] = {"vehicles_per_km": 10.0, "parked_per_km": 20.0, "stalled_probability": 0.3,
-                                   "pedestrians_per_km": 10.0, "jaywalk_per_min": 0.1}
+_DEFAULT_TRAFFIC: dict[str, Any] = json.loads(default_config())["traffic"]
+TRAFFIC_CHECK: dict[str, float] = {
+    k: v for k, v in json.loads(benchmark_traffic()).items() if v != _DEFAULT_TRAFFIC[k]
+}
 
 
 def traffic_check_config() -> dict[str, Any]:

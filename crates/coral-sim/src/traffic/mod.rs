@@ -277,9 +277,9 @@ impl TrafficConfig {
     /// (docs/evaluation.md), in which the autopilot is checked: 10 NPC
     /// vehicles and 20 parked per km, a stall in 30 % of episodes, 10
     /// pedestrians per km of sidewalk crossing mid-block 0.1 times a minute;
-    /// everything else the defaults. Python states the same table as
-    /// `coral.evaluation.autopilot.TRAFFIC_CHECK` (and
-    /// `configs/coral-traffic.toml` trains in it).
+    /// everything else the defaults. Python reads it through the binding
+    /// (`coral.evaluation.autopilot.TRAFFIC_CHECK`); `configs/coral-traffic.toml`
+    /// trains in it (a test compares the two).
     pub fn benchmark() -> TrafficConfig {
         TrafficConfig {
             vehicles_per_km: 10.0,
