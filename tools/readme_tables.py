@@ -8,7 +8,8 @@ A generated table sits between two markers in README.md:
 
 ``study DIR NAME`` is table NAME (``per_stage``, ``cross_town``,
 ``factorial``, ``lidar``, ...) of ``coral study report DIR``; ``report ARGS
--- NAME`` the table of ``coral report ARGS`` (paths relative to the
+-- NAME`` the table of ``coral report ARGS``, ``probe report DIRS --
+lidar_probe`` that of ``coral probe report DIRS`` (paths relative to the
 repository root). Each block is the table file's Markdown without its
 heading, so the README carries the numbers together with the notes that say
 how they were computed.
@@ -42,7 +43,10 @@ def _spec(spec: str) -> tuple[tuple[str, ...], str]:
         return ("study", "report", words[1]), words[2]
     if len(words) >= 4 and words[0] == "report" and words[-2] == "--":
         return ("report", *words[1:-2]), words[-1]
-    raise ValueError(f"README marker {spec!r}: expected 'study DIR TABLE' or 'report ARGS -- TABLE'")
+    if len(words) >= 5 and words[:2] == ["probe", "report"] and words[-2] == "--":
+        return ("probe", "report", *words[2:-2]), words[-1]
+    raise ValueError(f"README marker {spec!r}: expected 'study DIR TABLE', 'report ARGS -- TABLE' or "
+                     "'probe report DIRS -- TABLE'")
 
 
 def _table(md: str) -> str:

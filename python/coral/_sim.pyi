@@ -1,7 +1,7 @@
 """Type stubs of the compiled simulator module (crates/coral-py)."""
 
 import os
-from typing import Any, final
+from typing import Any, Sequence, final
 
 import numpy as np
 import numpy.typing as npt
@@ -155,6 +155,9 @@ class BatchEnv:
     def terminal_agent_poses(self, i: int) -> npt.NDArray[np.float64]:
         """`agent_poses` at the end of env i's last finished episode (valid
         where `done()` is non-zero)."""
+    def static_lidar(self, rows: Sequence[int]) -> npt.NDArray[np.float32]:
+        """The LiDAR bins of each env of `rows` at its pose now against the
+        static scene alone (no other road user), (len(rows), n_bins)."""
     def light_states(self, i: int) -> list[int]:
         """State of every light for env i: 1 green, 2 yellow, 3 red."""
     def set_stage(self, stage: str) -> None:

@@ -258,6 +258,86 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- coral probe ----------------------------------------------------------------------
+
+
+def _probe_run(args: argparse.Namespace) -> int:
+    from coral.common.atomic import file_sha256
+    from coral.common.progress import Progress
+    from coral.evaluation.metrics import summarize
+    from coral.evaluation.probe import FORMAT, probe_lidar, probe_table, write_probe
+    from coral.evaluation.protocol import episode_info, load_episode_list
+    from coral.evaluation.runs import list_sha256, map_spec_of_world_name
+    from coral.sim.maps import load_world
+    from coral.systems.models import MODEL_FILE
+
+    eps = load_episode_list(args.episodes)
+    map_arg = args.map
+    if map_arg is None:
+        world_name = episode_info(eps[0])["map"]
+        map_arg = map_spec_of_world_name(world_name)
+        if map_arg is None:
+            raise CoralError(f"{args.episodes}: episodes of map {world_name!r}; name the map with --map")
+    world = load_world(map_arg)
+    policy, label, model_dir, _, bins = _policy(args)
+    assert model_dir is not None
+    config: dict[str, Any] = {"lidar": {"n_bins": bins}} if bins is not None else {}
+    if args.traffic:
+        config["traffic"] = traffic_table(args.traffic)
+    out = Path(args.out)
+    got = probe_lidar(policy, world, eps, config=config, stage=_stage(args), n_envs=args.envs, threads=args.threads,
+                      progress=Progress(f"probe {world.name}", args.quiet))
+    doc = {"format": FORMAT, "policy": label, "model_sha256": file_sha256(model_dir / MODEL_FILE),
+           "map": map_arg, "world": world.name, "episodes_file": str(args.episodes), "list_sha256": list_sha256(eps),
+           "stage": args.stage, "config": config, "metrics": summarize(got["results"]), "rows": got["rows"]}
+    write_probe(out, doc)
+    table = probe_table([(out.name, doc)])
+    table.write(out)
+    if not args.quiet:
+        print(table.to_markdown("#"))
+    print(f"wrote {out / 'probe.json'} and {out / 'lidar_probe.md'}")
+    return 0
+
+
+def _probe_report(args: argparse.Namespace) -> int:
+    from coral.evaluation.probe import probe_table, read_probe
+
+    docs = [(Path(d).name, read_probe(Path(d))) for d in args.probes]
+    for p in probe_table(docs).write(Path(args.out)):
+        print(p)
+    return 0
+
+
+def _add_probe_parser(sub: Any) -> None:
+    """``coral probe run|report``: does a policy use its LiDAR histogram?"""
+    pr = sub.add_parser("probe", help="does a policy use its LiDAR? its actions with the histogram and blind")
+    psub = pr.add_subparsers(dest="probe_command", required=True)
+    r = psub.add_parser(
+        "run", help="play an episode list as coral eval does, asking the policy for its blind action too",
+        description="Plays every episode of an episode list once, as `coral eval` plays it (the same trajectories "
+                    "and results), and on every step also asks the policy for its action at the same state with "
+                    "its LiDAR stream blind (nothing within range). Writes OUT/probe.json and OUT/lidar_probe.md: "
+                    "the speed command (throttle - brake) with and without the histogram, by the distance to the "
+                    "nearest agent ahead on the route and over the last seconds before each collision with a "
+                    "vehicle. " + UNPICKLE_WARNING.capitalize() + ".")
+    r.add_argument("--model", required=True, metavar="RUN_OR_CHECKPOINT_DIR", help="a trained CORAL model")
+    r.add_argument("--lidar-bins", type=int, default=None, help="LiDAR bins (default: the model's)")
+    r.add_argument("--episodes", required=True, metavar="FILE", help="the episode list (JSON Lines) to play")
+    r.add_argument("--map", default=None, help="map of the episodes (default: from their map name)")
+    r.add_argument("--stage", type=int, default=4, help="stage whose off-route criterion applies (default 4)")
+    r.add_argument("--config", default=None, help="CORAL config with the [[stage]] tables")
+    _add_traffic_flag(r)
+    r.add_argument("--envs", type=int, default=16, help="parallel environments")
+    r.add_argument("--threads", type=int, default=0, help="stepping threads (0 = all cores)")
+    r.add_argument("--out", required=True, help="probe directory")
+    r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.set_defaults(func=_probe_run, autopilot=False, random=False)
+    t = psub.add_parser("report", help="one table over several probe directories")
+    t.add_argument("probes", nargs="+", metavar="PROBE_DIR", help="directories written by `coral probe run`")
+    t.add_argument("--out", required=True, help="report directory (lidar_probe.md, .csv, .json)")
+    t.set_defaults(func=_probe_report)
+
+
 # -- coral render ---------------------------------------------------------------------
 
 
@@ -668,6 +748,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=_render)
 
     _add_vae_parser(sub)
+    _add_probe_parser(sub)
     _add_export_parser(sub)
     _add_study_parser(sub)
     return p

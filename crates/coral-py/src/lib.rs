@@ -539,6 +539,23 @@ impl PyBatchEnv {
         Ok(agent_rows(py, self.inner.terminal_agents(i)))
     }
 
+    /// The LiDAR bins of each env of `rows` at its pose now against the
+    /// static scene alone (no other road user), (len(rows), n_bins): the
+    /// observation's LiDAR stream with the traffic taken out.
+    fn static_lidar<'py>(&mut self, py: Python<'py>, rows: Vec<usize>) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let bins = if self.inner.n_envs() > 0 { self.inner.env(0).config().lidar.n_bins } else { 0 };
+        let a = PyArray2::zeros(py, [rows.len(), bins], false);
+        {
+            let mut w = a.readwrite();
+            let s = w.as_slice_mut().expect("fresh array is contiguous");
+            for (k, &i) in rows.iter().enumerate() {
+                self.check_env(i)?;
+                self.inner.static_lidar(i, &mut s[k * bins..(k + 1) * bins]).py_err()?;
+            }
+        }
+        Ok(a)
+    }
+
     /// State of every traffic light as seen by env i: 1 green, 2 yellow, 3 red.
     fn light_states(&self, i: usize) -> PyResult<Vec<u32>> {
         if i >= self.inner.n_envs() {

@@ -420,6 +420,14 @@ impl BatchEnv {
         &self.slots[i].terminal_agents
     }
 
+    /// [`Env::static_lidar`] of env `i`: its LiDAR bins now, without the
+    /// other road users.
+    pub fn static_lidar(&mut self, i: usize, out: &mut [f32]) -> Result<()> {
+        let n = self.slots.len();
+        let slot = self.slots.get_mut(i).ok_or_else(|| SimError::input(format!("env index {i} out of range ({n} envs)")))?;
+        slot.env.static_lidar(out)
+    }
+
     /// List position of the episode env i is playing (list sources, while
     /// active).
     pub fn list_index(&self, i: usize) -> Option<usize> {

@@ -44,6 +44,10 @@ BUILTIN_POLICIES = ("autopilot", "random", "constant")
 #: Called with (episodes finished, episodes to play).
 ProgressFn = Callable[[int, int], None]
 
+#: Called with (env, rows playing, their episodes' list indices, the rows'
+#: observations, the policy's actions for them) before each step.
+StepHook = Callable[[BatchEnv, Sequence[int], Sequence[int], npt.NDArray[np.float32], npt.NDArray[np.float32]], None]
+
 
 # -- stages --------------------------------------------------------------------
 
@@ -243,6 +247,7 @@ def evaluate(
     config: Mapping[str, Any] | None = None,
     indices: Sequence[int] | None = None,
     on_result: Callable[[dict[str, Any]], None] | None = None,
+    on_step: StepHook | None = None,
     seed: int = 0,
     threads: int = 0,
 ) -> list[dict[str, Any]]:
@@ -271,6 +276,11 @@ def evaluate(
     :param indices: the episodes' indices in a larger list (their results'
         ``index``), when ``episodes`` is part of one (e.g. when resuming).
     :param on_result: called with each result as its episode finishes.
+    :param on_step: for a policy function, called on every step before the
+        env steps with the env, the rows playing, their episodes' indices
+        (as in the results), the observations the policy saw and its
+        actions (an analysis such as :mod:`coral.evaluation.probe` looks at
+        the same states the evaluation plays).
     :param threads: stepping threads (0 = all cores).
     :returns: per-episode dicts: the episode summary (seed, reason, steps,
         success, collision, d0_m, d_final_m, route_completion,
@@ -319,6 +329,8 @@ def evaluate(
             if live:
                 obs = observer(env, rows=live) if observer is not None else env.obs()[live]
                 actions[live] = act(policy, obs)
+                if on_step is not None:
+                    on_step(env, live, [idx[p] for p in playing if p is not None], obs, actions[live])
             actions = np.ascontiguousarray(actions)
         env.step(actions)
         done = env.done()

@@ -805,6 +805,22 @@ impl Env {
         self.time_s
     }
 
+    /// The LiDAR histogram at the ego's pose now against the static scene
+    /// alone: what the observation's LiDAR bins would read with no other
+    /// road user in the world (an analysis of what the agents change in a
+    /// policy's input; `lidar.n_bins` values into `out`).
+    pub fn static_lidar(&mut self, out: &mut [f32]) -> Result<()> {
+        let n = self.cfg.lidar.n_bins;
+        if out.len() != n {
+            return Err(crate::SimError::input(format!("static LiDAR buffer has {} values, expected {n}", out.len())));
+        }
+        if n == 0 {
+            return Ok(());
+        }
+        let st = *self.vehicle.state();
+        self.lidar.scan(&self.world.scene, st.position, st.yaw_rad, out)
+    }
+
     /// State of every traffic light of the map at the current time.
     pub fn light_states(&self) -> Vec<LightState> {
         let map = &self.world.map;
