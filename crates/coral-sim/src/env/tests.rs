@@ -825,3 +825,31 @@ fn fault_goes_to_whoever_drives_into_the_other() {
     assert!(!ego_caused(ego, x * 5.0, 1.05, 0.0, false, &body(Pedestrian, Vec2::new(0.0, 1.4), -y, 1.4)));
     assert!(ego_caused(ego, x * 5.0, 1.05, 0.0, false, &body(Pedestrian, Vec2::new(2.5, 0.5), y, 1.4)));
 }
+
+#[test]
+fn the_static_lidar_is_the_observation_with_the_other_road_users_taken_out() {
+    // A vehicle stalled on the route 40 m ahead: the forward bins see it as
+    // the car closes in; the static scan of the same pose does not.
+    let w = world(test_maps::straight_road(400.0, 1), vec![]);
+    let ep = episode(&w, Vec2::new(20.0, -1.75), Vec2::new(250.0, -1.75), 0.0, 0.0, vec![]);
+    let mut cfg = EnvConfig { mode: Mode::Eval, ..Default::default() };
+    cfg.traffic.stalled_probability = 1.0;
+    cfg.traffic.stalled_ahead_m = [40.0, 40.0];
+    cfg.traffic.stalled_duration_s = [60.0, 60.0];
+    let mut r = Run::new(&w, cfg, ep);
+    let off = crate::layout::lidar_offset(r.env.config().observation);
+    let mut empty = vec![0.0f32; 64];
+    let mut nearer = 0;
+    for _ in 0..150 {
+        let v = cruise(&r, 4.0);
+        assert_eq!(r.step(0.0, v, 0.0), None, "short of the stalled vehicle");
+        r.env.static_lidar(&mut empty).unwrap();
+        let seen = &r.obs[off..off + 64];
+        assert!(seen.iter().zip(&empty).all(|(s, e)| s <= e), "the agent only shortens bins");
+        // Nothing else on this straight road within 30 m ahead: free bins.
+        assert!(empty[24..40].iter().all(|&e| e == 1.0), "{empty:?}");
+        nearer += seen.iter().zip(&empty).filter(|(s, e)| s < e).count();
+    }
+    assert!(nearer > 0, "the stalled vehicle showed up in the scan");
+    assert!(r.env.static_lidar(&mut [0.0; 63]).is_err(), "a buffer of the wrong size is refused");
+}
