@@ -133,4 +133,8 @@ def test_probe_run_and_report_on_the_command_line(world: World, episodes: list[s
     assert main(["probe", "report", str(out), str(out), "--out", str(rep)]) == 0
     md = (rep / "lidar_probe.md").read_text()
     assert md.count("| probe | 0-5 m |") == 2
+    assert main(["probe", "report", str(out), "--band", "0-5", "--band", "pre-collision", "--out", str(rep)]) == 0
+    rows = json.loads((rep / "lidar_probe.json").read_text())["rows"]
+    assert [r["band"].split(" (")[0] for r in rows] == ["0-5 m", "last 2 s before hitting a vehicle"]
+    assert main(["probe", "report", str(out), "--band", "0-4", "--out", str(rep)]) == 2
     assert main(["probe", "report", str(tmp_path / "nothing"), "--out", str(rep)]) == 2

@@ -303,7 +303,7 @@ def _probe_report(args: argparse.Namespace) -> int:
     from coral.evaluation.probe import probe_table, read_probe
 
     docs = [(Path(d).name, read_probe(Path(d))) for d in args.probes]
-    for p in probe_table(docs).write(Path(args.out)):
+    for p in probe_table(docs, args.band).write(Path(args.out)):
         print(p)
     return 0
 
@@ -334,6 +334,9 @@ def _add_probe_parser(sub: Any) -> None:
     r.set_defaults(func=_probe_run, autopilot=False, random=False)
     t = psub.add_parser("report", help="one table over several probe directories")
     t.add_argument("probes", nargs="+", metavar="PROBE_DIR", help="directories written by `coral probe run`")
+    t.add_argument("--band", action="append", default=None, metavar="BAND",
+                   help="only this band (repeatable): 0-5, 5-10, 10-20, 20-30 (m to the agent ahead), none, "
+                        "pre-collision (default: all)")
     t.add_argument("--out", required=True, help="report directory (lidar_probe.md, .csv, .json)")
     t.set_defaults(func=_probe_report)
 

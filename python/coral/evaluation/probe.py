@@ -212,8 +212,21 @@ def _signed(v: float) -> str:
     return f"{v:+.3f}" if math.isfinite(v) else "—"
 
 
-def probe_table(docs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
-    """One row per (policy, band) of the probe files ``docs`` (label, doc)."""
+def band_keys() -> dict[str, str]:
+    """Short names of the bands (``coral probe report --band``) -> their labels."""
+    keys = {f"{lo:g}-{hi:g}": band_label(lo, hi) for lo, hi in BANDS_M}
+    return {**keys, "none": NONE_BAND, "pre-collision": pre_collision_label()}
+
+
+def probe_table(docs: Sequence[tuple[str, Mapping[str, Any]]], bands: Sequence[str] | None = None) -> Table:
+    """One row per (policy, band) of the probe files ``docs`` (label, doc);
+    ``bands``: only these (short names of :func:`band_keys`), in the files'
+    order."""
+    keys = band_keys()
+    unknown = [b for b in bands or [] if b not in keys]
+    if unknown:
+        raise ConfigError(f"probe bands {unknown}: expected some of {', '.join(keys)}")
+    keep = {keys[b] for b in bands} if bands else set(keys.values())
     cols = [Column("policy", "Policy", align="left"), Column("band", "Agent ahead", align="left"),
             Column("steps", "Steps"),
             Column("speed_cmd_seen", "Speed cmd", fmt=_signed),
@@ -226,6 +239,8 @@ def probe_table(docs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
     rows = []
     for label, doc in docs:
         for r in doc["rows"]:
+            if r["band"] not in keep:
+                continue
             band = r["band"] if "collisions" not in r else f"{r['band']} ({r['collisions']} collisions)"
             rows.append({**r, "policy": label, "band": band})
     notes = [
