@@ -186,6 +186,30 @@ def test_red_stop_target_speed_is_off_in_the_paper_config_and_brakes_to_the_line
         load_config(overrides={"reward.safety.red_stop_decel_mps2": -1.0})
 
 
+def test_follow_target_speed_is_off_in_the_paper_config_and_brakes_behind_the_agent_ahead_when_on() -> None:
+    assert CFG.reward.safety.follow_decel_mps2 == 0.0
+    # Ego at 6 m/s: an agent 8 m ahead at 2 m/s, one 1 m ahead standing, none.
+    q = rows(3, speed=6.0)
+    q[:, QUANTITY["agent_ahead_distance"]] = [8.0, 1.0, -1.0]
+    q[:, QUANTITY["agent_closing_speed"]] = [4.0, 6.0, 0.0]
+    paper = StageAwareReward(CFG.reward, stage=4)
+    assert np.allclose(paper.target_speed(q), 6.5), "the paper's target ignores the traffic"
+    tuned = load_config(overrides={"reward.safety.follow_decel_mps2": 3.0})
+    r = StageAwareReward(tuned.reward, stage=4)
+    assert np.allclose(r.target_speed(q), [math.sqrt(2.0**2 + 2 * 3.0 * (8.0 - 2.0)), 0.0, 6.5])
+    # A leader faster than the road's target leaves the target as it was.
+    q[0, QUANTITY["agent_closing_speed"]] = -4.0
+    assert r.target_speed(q)[0] == pytest.approx(6.5)
+    # Standing 1 m behind a stopped agent scores like cruising on target.
+    q[1, QUANTITY["speed"]] = 0.0
+    r.reset(3)
+    call(r, q)
+    assert r.last_terms["safety"][1] == pytest.approx(0.9)
+    for key, bad_value in (("follow_decel_mps2", -1.0), ("follow_gap_m", float("nan"))):
+        with pytest.raises(coral.ConfigError, match=key):
+            load_config(overrides={f"reward.safety.{key}": bad_value})
+
+
 def test_smoothness_terms() -> None:
     r = StageAwareReward(CFG.reward, stage=1)
     r.reset(1)
@@ -304,6 +328,7 @@ TUNED = [
     ("coral-1env.toml", "coral.toml", "train.n_envs"),
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),
     ("coral-gamma.toml", "coral-recommended.toml", "ppo.gamma"),
+    ("coral-traffic-follow.toml", "coral-traffic.toml", "reward.safety.follow_decel_mps2"),
 ]
 
 

@@ -121,6 +121,13 @@ class Safety:
     #: paper): inside the stop zone the target speed is at most
     #: sqrt(2 a d) at d metres from the line.
     red_stop_decel_mps2: float
+    #: Braking profile behind the agent ahead on the route (m/s^2; 0 = none,
+    #: the paper): the target speed is at most sqrt(v_l^2 + 2 a (d - gap)),
+    #: the speed from which braking at a meets the agent's speed v_l with
+    #: ``follow_gap_m`` to spare, d the bumper gap (m).
+    follow_decel_mps2: float = 0.0
+    #: The gap that braking profile keeps to the agent ahead, m.
+    follow_gap_m: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -365,6 +372,12 @@ def _validate(c: Config, src: str) -> None:
     a = c.reward.safety.red_stop_decel_mps2
     if not (math.isfinite(a) and a >= 0):
         raise bad("reward.safety.red_stop_decel_mps2", a, "must be >= 0 (0 = off)")
+    a = c.reward.safety.follow_decel_mps2
+    if not (math.isfinite(a) and a >= 0):
+        raise bad("reward.safety.follow_decel_mps2", a, "must be >= 0 (0 = off)")
+    g = c.reward.safety.follow_gap_m
+    if not (math.isfinite(g) and g >= 0):
+        raise bad("reward.safety.follow_gap_m", g, "must be >= 0 m")
     if c.reward.mission.progress_norm_m <= 0:
         raise bad("reward.mission.progress_norm_m", c.reward.mission.progress_norm_m, "must be > 0")
     t = c.train

@@ -102,6 +102,12 @@ class StageAwareReward:
             red = _col(q, "in_stop_zone") > 0.5
             d = np.maximum(_col(q, "stop_line_distance"), 0.0)
             vt = np.where(red, np.minimum(vt, np.sqrt(2.0 * s.red_stop_decel_mps2 * d)), vt)
+        if s.follow_decel_mps2 > 0:
+            gap = _col(q, "agent_ahead_distance")
+            ahead = gap >= 0.0  # -1: no agent ahead on the route
+            v_lead = np.maximum(_col(q, "speed") - _col(q, "agent_closing_speed"), 0.0)
+            room = np.maximum(gap - s.follow_gap_m, 0.0)
+            vt = np.where(ahead, np.minimum(vt, np.sqrt(v_lead * v_lead + 2.0 * s.follow_decel_mps2 * room)), vt)
         return vt
 
     def safety(self, q: npt.NDArray[np.float32]) -> F:
