@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -118,7 +119,7 @@ class LidarProbe:
     bands: dict[str, _Sums] = field(default_factory=dict)
     #: Per playing episode (list index): its last ``PRE_COLLISION_S`` of
     #: steps' actions (seen, and under each counterfactual).
-    recent: dict[int, list[tuple[Actions, dict[str, Actions]]]] = field(default_factory=dict)
+    recent: dict[int, deque[tuple[Actions, dict[str, Actions]]]] = field(default_factory=dict)
     pre_collision: _Sums = field(default_factory=_Sums)
     vehicle_collisions: int = 0
 
@@ -143,13 +144,11 @@ class LidarProbe:
             placed |= m
         self.bands[NONE_BAND].add(seen[~placed], {v: a[~placed] for v, a in others.items()})
         for k, i in enumerate(indices):
-            buf = self.recent.setdefault(i, [])
+            buf = self.recent.setdefault(i, deque(maxlen=self.window))
             buf.append((seen[k], {v: a[k] for v, a in others.items()}))
-            if len(buf) > self.window:
-                del buf[0]
 
     def on_result(self, r: Mapping[str, Any]) -> None:
-        buf = self.recent.pop(int(r["index"]), [])
+        buf = self.recent.pop(int(r["index"]), deque())
         if r.get("reason") == "collision" and r.get("collision_kind") == "vehicle" and buf:
             self.vehicle_collisions += 1
             self.pre_collision.add(np.array([b[0] for b in buf]),
