@@ -265,7 +265,7 @@ def _probe_run(args: argparse.Namespace) -> int:
     from coral.common.atomic import file_sha256
     from coral.common.progress import Progress
     from coral.evaluation.metrics import summarize
-    from coral.evaluation.probe import FORMAT, probe_lidar, probe_table, write_probe
+    from coral.evaluation.probe import FORMAT, probe_policy, probe_table, write_probe
     from coral.evaluation.protocol import episode_info, load_episode_list
     from coral.evaluation.runs import list_sha256, map_spec_of_world_name
     from coral.sim.maps import load_world
@@ -285,9 +285,9 @@ def _probe_run(args: argparse.Namespace) -> int:
     if args.traffic:
         config["traffic"] = traffic_table(args.traffic)
     out = Path(args.out)
-    got = probe_lidar(policy, world, eps, config=config, stage=_stage(args), n_envs=args.envs, threads=args.threads,
-                      progress=Progress(f"probe {world.name}", args.quiet))
-    doc = {"format": FORMAT, "policy": label, "model_sha256": file_sha256(model_dir / MODEL_FILE),
+    got = probe_policy(args.kind, policy, world, eps, config=config, stage=_stage(args), n_envs=args.envs,
+                       threads=args.threads, progress=Progress(f"probe {world.name}", args.quiet))
+    doc = {"format": FORMAT, "kind": args.kind, "policy": label, "model_sha256": file_sha256(model_dir / MODEL_FILE),
            "map": map_arg, "world": world.name, "episodes_file": str(args.episodes), "list_sha256": list_sha256(eps),
            "stage": args.stage, "config": config, "metrics": summarize(got["results"]), "rows": got["rows"]}
     write_probe(out, doc)
@@ -295,7 +295,7 @@ def _probe_run(args: argparse.Namespace) -> int:
     table.write(out)
     if not args.quiet:
         print(table.to_markdown("#"))
-    print(f"wrote {out / 'probe.json'} and {out / 'lidar_probe.md'}")
+    print(f"wrote {out / 'probe.json'} and {out / (table.name + '.md')}")
     return 0
 
 
@@ -310,16 +310,18 @@ def _probe_report(args: argparse.Namespace) -> int:
 
 def _add_probe_parser(sub: Any) -> None:
     """``coral probe run|report``: does a policy use its LiDAR histogram?"""
-    pr = sub.add_parser("probe", help="does a policy use its LiDAR? its actions with the histogram and blind")
+    pr = sub.add_parser("probe", help="what a policy does with an input: its actions with the input changed")
     psub = pr.add_subparsers(dest="probe_command", required=True)
     r = psub.add_parser(
-        "run", help="play an episode list as coral eval does, asking the policy for its blind action too",
+        "run", help="play an episode list as coral eval does, asking the policy about changed inputs too",
         description="Plays every episode of an episode list once, as `coral eval` plays it (the same trajectories "
                     "and results), and on every step also asks the policy for its action at the same state with "
-                    "its LiDAR stream blind (nothing within range). Writes OUT/probe.json and OUT/lidar_probe.md: "
-                    "the speed command (throttle - brake) with and without the histogram, by the distance to the "
-                    "nearest agent ahead on the route and over the last seconds before each collision with a "
-                    "vehicle. " + UNPICKLE_WARNING.capitalize() + ".")
+                    "an input changed. --kind lidar: the LiDAR histogram without the other road users and blind, "
+                    "by the distance to the nearest agent ahead on the route and before each collision with a "
+                    "vehicle; --kind light: a red light shown green, by the distance to its stop line and before "
+                    "each red light run. Writes OUT/probe.json and OUT/<kind>_probe.md (the speed command, "
+                    "throttle - brake, as played and its change). " + UNPICKLE_WARNING.capitalize() + ".")
+    r.add_argument("--kind", choices=("lidar", "light"), default="lidar", help="what to change (default lidar)")
     r.add_argument("--model", required=True, metavar="RUN_OR_CHECKPOINT_DIR", help="a trained CORAL model")
     r.add_argument("--lidar-bins", type=int, default=None, help="LiDAR bins (default: the model's)")
     r.add_argument("--episodes", required=True, metavar="FILE", help="the episode list (JSON Lines) to play")
@@ -335,9 +337,10 @@ def _add_probe_parser(sub: Any) -> None:
     t = psub.add_parser("report", help="one table over several probe directories")
     t.add_argument("probes", nargs="+", metavar="PROBE_DIR", help="directories written by `coral probe run`")
     t.add_argument("--band", action="append", default=None, metavar="BAND",
-                   help="only this band (repeatable): 0-5, 5-10, 10-20, 20-30 (m to the agent ahead), none, "
-                        "pre-collision (default: all)")
-    t.add_argument("--out", required=True, help="report directory (lidar_probe.md, .csv, .json)")
+                   help="only this band (repeatable); lidar: 0-5, 5-10, 10-20, 20-30 (m to the agent ahead), none, "
+                        "pre-collision; light: 0-5, 5-10, 10-20, 20-50 (m to the red light's line), pre-violation "
+                        "(default: all)")
+    t.add_argument("--out", required=True, help="report directory (<kind>_probe.md, .csv, .json)")
     t.set_defaults(func=_probe_report)
 
 

@@ -1,18 +1,26 @@
-"""Does a policy use its LiDAR histogram? A counterfactual probe.
+"""What does a policy do with an input? Counterfactual probes.
 
-The probe plays an evaluation list exactly as ``coral eval`` does (same
+A probe plays an evaluation list exactly as ``coral eval`` does (same
 episodes, same deterministic actions, same trajectories) and, on every
-step, asks the policy two more questions about this very state: what would
-it do if its histogram showed the static scene alone (the simulator's scan
-from the same pose with the other road users taken out), and what if it
-saw nothing at all (every bin 1.0)? The first gap is what the vehicles and
-pedestrians in the histogram change in the decision, the second what the
-histogram as a whole does. Both are reported by the distance to the
-nearest agent ahead on the route (the simulator's ``agent_ahead_distance``,
-which the policy never sees) and over the last seconds before each
-collision with a vehicle: a policy that uses the histogram to keep its
-distance slows down, when something is close ahead, more than it would
-without the agents in view.
+step, asks the policy again about this very state with one of its inputs
+changed: the answer as played minus the counterfactual one is what that
+input changes in the decision. The gaps are reported by bands of a
+simulator quantity the policy does not observe, and over the last seconds
+before an event it should have avoided.
+
+- ``lidar``: the histogram with the other road users taken out (the
+  simulator's scan of the static scene from the same pose, a stream the
+  policy meets in every static episode) and blind (every bin 1.0, a state
+  it never met); bands: the bumper distance to the nearest agent ahead on
+  the route (``agent_ahead_distance``); event: hitting a vehicle. A policy
+  that keeps its distance because of what the histogram shows slows down,
+  with an agent close ahead, more than without the agents in view.
+- ``light``: the rules block with the light ahead shown green instead of
+  red (light state one-hot and stop-zone flag; the distance to the light
+  stays); bands: the distance to the red light's stop line
+  (``stop_line_distance``, red steps only); event: running a red light. A
+  policy that stops because the light is red slows down, near the line,
+  more than it would on green.
 
 The speed command is ``throttle - brake`` (in [-1, 1]; negative: braking);
 the steer is reported as a mean absolute difference.
@@ -25,7 +33,7 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -39,45 +47,45 @@ from coral.sim.layout import ObservationLayout
 from coral.sim.quantities import QUANTITY
 from coral.systems.models import PolicyFn
 
-#: Bands of the bumper distance to the nearest agent ahead on the route, m
-#: (the LiDAR's range is 30 m); steps with no agent ahead (or one beyond
-#: the last band) form the band "none within 30 m".
-BANDS_M: tuple[tuple[float, float], ...] = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 30.0))
-NONE_BAND = "none within 30 m"
-
-#: The window before a collision with a vehicle that the probe looks at, s.
-PRE_COLLISION_S = 2.0
+#: The window before an event (a collision, a red light run), s.
+PRE_EVENT_S = 2.0
 
 #: The probe file's format version.
-FORMAT = 1
+FORMAT = 2
+
+Actions = npt.NDArray[np.float64]
+Obs = npt.NDArray[np.float32]
 
 
 def band_label(lo: float, hi: float) -> str:
     return f"{lo:g}-{hi:g} m"
 
 
-def pre_collision_label() -> str:
-    return f"last {PRE_COLLISION_S:g} s before hitting a vehicle"
-
-
-#: The counterfactual inputs, by name: the LiDAR stream with the other road
-#: users taken out (the static scene's scan from the same pose), and blind.
-VARIANTS = ("no_agents", "blind")
+#: The LiDAR probe's bands: bumper distance to the agent ahead, m (the
+#: LiDAR's range is 30 m; farther, or none, is the band "none").
+AGENT_BANDS_M: tuple[tuple[float, float], ...] = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 30.0))
+#: The light probe's bands: distance to a red light's stop line, m.
+STOP_BANDS_M: tuple[tuple[float, float], ...] = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 50.0))
 
 
 @dataclass
 class _Sums:
-    """Running sums of one band: steps, the speed command as seen and under
-    each counterfactual, and the mean absolute change of speed command and
-    steer under each."""
+    """Running sums of one band: steps, the speed command as played and
+    under each counterfactual, and the absolute changes of speed command
+    and steer under each."""
 
+    variants: tuple[str, ...]
     steps: int = 0
     seen: float = 0.0
-    other: dict[str, float] = field(default_factory=lambda: dict.fromkeys(VARIANTS, 0.0))
-    abs_speed: dict[str, float] = field(default_factory=lambda: dict.fromkeys(VARIANTS, 0.0))
-    abs_steer: dict[str, float] = field(default_factory=lambda: dict.fromkeys(VARIANTS, 0.0))
+    other: dict[str, float] = field(default_factory=dict)
+    abs_speed: dict[str, float] = field(default_factory=dict)
+    abs_steer: dict[str, float] = field(default_factory=dict)
 
-    def add(self, seen: npt.NDArray[np.float64], others: Mapping[str, npt.NDArray[np.float64]]) -> None:
+    def __post_init__(self) -> None:
+        for d in (self.other, self.abs_speed, self.abs_steer):
+            d.update(dict.fromkeys(self.variants, 0.0))
+
+    def add(self, seen: Actions, others: Mapping[str, Actions]) -> None:
         """``seen`` and each of ``others``: ``(k, 3)`` actions (steer, throttle, brake)."""
         if not len(seen):
             return
@@ -97,7 +105,7 @@ class _Sums:
             return x / n if n else math.nan
 
         out: dict[str, Any] = {"band": band, "steps": n, "speed_cmd_seen": mean(self.seen)}
-        for v in VARIANTS:
+        for v in self.variants:
             out[f"speed_cmd_{v}"] = mean(self.other[v])
             out[f"effect_{v}"] = mean(self.seen - self.other[v])
             out[f"abs_speed_cmd_diff_{v}"] = mean(self.abs_speed[v])
@@ -105,85 +113,188 @@ class _Sums:
         return out
 
 
-Actions = npt.NDArray[np.float64]
+class Probe:
+    """One kind of counterfactual probe: its changed inputs (``VARIANTS``,
+    with the table's words for each), its bands and its event. The step
+    hook (:func:`coral.evaluation.protocol.evaluate`'s ``on_step``) and
+    ``on_result`` accumulate the per-band sums."""
 
+    KIND: ClassVar[str]
+    TITLE: ClassVar[str]
+    #: Counterfactual name -> (what the effect column is the effect of, its short name).
+    VARIANTS: ClassVar[dict[str, tuple[str, str]]]
+    #: Short band names (``coral probe report --band``) -> labels, in table order.
+    BANDS: ClassVar[dict[str, str]]
+    #: Short name and label of the window before the event.
+    EVENT: ClassVar[tuple[str, str]]
+    NOTE: ClassVar[str]
 
-@dataclass
-class LidarProbe:
-    """The probe's step hook (:func:`coral.evaluation.protocol.evaluate`'s
-    ``on_step``) and its per-band sums."""
+    def __init__(self, policy: PolicyFn, layout: ObservationLayout, dt_s: float) -> None:
+        self.policy, self.layout = policy, layout
+        names = tuple(self.VARIANTS)
+        self.sums = {label: _Sums(names) for label in self.BANDS.values()}
+        self.pre_event = _Sums(names)
+        self.events = 0
+        self.window = max(1, round(PRE_EVENT_S / dt_s))
+        #: Per playing episode (list index): its last PRE_EVENT_S of actions.
+        self.recent: dict[int, deque[tuple[Actions, dict[str, Actions]]]] = {}
 
-    policy: PolicyFn
-    lidar: slice
-    dt_s: float
-    bands: dict[str, _Sums] = field(default_factory=dict)
-    #: Per playing episode (list index): its last ``PRE_COLLISION_S`` of
-    #: steps' actions (seen, and under each counterfactual).
-    recent: dict[int, deque[tuple[Actions, dict[str, Actions]]]] = field(default_factory=dict)
-    pre_collision: _Sums = field(default_factory=_Sums)
-    vehicle_collisions: int = 0
+    # -- what a kind defines ---------------------------------------------
 
-    def __post_init__(self) -> None:
-        for lo, hi in BANDS_M:
-            self.bands[band_label(lo, hi)] = _Sums()
-        self.bands[NONE_BAND] = _Sums()
-        self.window = max(1, round(PRE_COLLISION_S / self.dt_s))
+    def inputs(self, env: BatchEnv, rows: Sequence[int], obs: Obs) -> dict[str, Obs]:
+        raise NotImplementedError
 
-    def on_step(self, env: BatchEnv, rows: Sequence[int], indices: Sequence[int], obs: npt.NDArray[np.float32],
+    def band_of(self, q: npt.NDArray[np.float32]) -> list[str | None]:
+        """Each row's band label (None: in none of them) from its quantities."""
+        raise NotImplementedError
+
+    def event_on_step(self, q: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
+        """Rows whose last step was the event (seen in the quantities)."""
+        return np.zeros(len(q), dtype=bool)
+
+    def event_on_result(self, r: Mapping[str, Any]) -> bool:
+        """Whether an episode ended by the event."""
+        return False
+
+    # -- the hooks -----------------------------------------------------------
+
+    def on_step(self, env: BatchEnv, rows: Sequence[int], indices: Sequence[int], obs: Obs,
                 actions: npt.NDArray[np.float32]) -> None:
-        inputs = {v: np.array(obs, dtype=np.float32, copy=True) for v in VARIANTS}
-        inputs["no_agents"][:, self.lidar] = env.static_lidar(list(rows))
-        inputs["blind"][:, self.lidar] = 1.0
-        others = {v: act(self.policy, o).astype(np.float64) for v, o in inputs.items()}
+        q = env.quantities()[list(rows)]
+        for row in np.flatnonzero(self.event_on_step(q)):
+            self._event(self.recent.pop(indices[int(row)], deque()))
+        others = {v: act(self.policy, o).astype(np.float64) for v, o in self.inputs(env, rows, obs).items()}
         seen = np.asarray(actions, dtype=np.float64)
-        d = env.quantities()[list(rows), QUANTITY["agent_ahead_distance"]].astype(np.float64)
-        placed = np.zeros(len(rows), dtype=bool)
-        for lo, hi in BANDS_M:
-            m = (d >= lo) & (d < hi)
-            self.bands[band_label(lo, hi)].add(seen[m], {v: a[m] for v, a in others.items()})
-            placed |= m
-        self.bands[NONE_BAND].add(seen[~placed], {v: a[~placed] for v, a in others.items()})
+        bands = self.band_of(q)
+        for label, s in self.sums.items():
+            m = np.array([b == label for b in bands], dtype=bool)
+            s.add(seen[m], {v: a[m] for v, a in others.items()})
         for k, i in enumerate(indices):
             buf = self.recent.setdefault(i, deque(maxlen=self.window))
             buf.append((seen[k], {v: a[k] for v, a in others.items()}))
 
     def on_result(self, r: Mapping[str, Any]) -> None:
         buf = self.recent.pop(int(r["index"]), deque())
-        if r.get("reason") == "collision" and r.get("collision_kind") == "vehicle" and buf:
-            self.vehicle_collisions += 1
-            self.pre_collision.add(np.array([b[0] for b in buf]),
-                                   {v: np.array([b[1][v] for b in buf]) for v in VARIANTS})
+        if self.event_on_result(r):
+            self._event(buf)
+
+    def _event(self, buf: deque[tuple[Actions, dict[str, Actions]]]) -> None:
+        if buf:
+            self.events += 1
+            self.pre_event.add(np.array([b[0] for b in buf]), {v: np.array([b[1][v] for b in buf]) for v in self.VARIANTS})
 
     def rows(self) -> list[dict[str, Any]]:
-        out = [s.row(b) for b, s in self.bands.items()]
-        out.append({**self.pre_collision.row(pre_collision_label()), "collisions": self.vehicle_collisions})
+        out = [s.row(label) for label, s in self.sums.items()]
+        out.append({**self.pre_event.row(self.EVENT[1]), "events": self.events})
         return out
 
 
-def probe_lidar(policy: PolicyFn, world: World, episodes: Sequence[str], *, config: Mapping[str, Any],
-                stage: Mapping[str, Any] | None = None, n_envs: int = 16, threads: int = 0,
-                progress: Progress | None = None) -> dict[str, Any]:
-    """Plays ``episodes`` with ``policy`` (as :func:`evaluate`) and returns
-    the probe's rows (one per distance band, then the pre-collision window)
+class LidarProbe(Probe):
+    KIND = "lidar"
+    TITLE = "LiDAR probe: the action with the histogram and without it"
+    VARIANTS = {"no_agents": ("the agents", "agents"), "blind": ("the histogram", "histogram")}
+    BANDS = {**{f"{lo:g}-{hi:g}": band_label(lo, hi) for lo, hi in AGENT_BANDS_M}, "none": "none within 30 m"}
+    EVENT = ("pre-collision", f"last {PRE_EVENT_S:g} s before hitting a vehicle")
+    NOTE = ("The LiDAR probe (`coral probe run --kind lidar`): the evaluation list played as `coral eval` plays "
+            "it; on every step the policy is also asked for its action at the same state with two other LiDAR "
+            "streams: the static scene's scan from the same pose (the other road users taken out) and a blind "
+            "one (every bin 1.0: nothing within the 30 m range, a state it never met in training). Speed cmd: "
+            "throttle − brake, mean over the band's steps (negative: braking). Effect of the agents: the speed "
+            "command as played minus the one without the road users in the histogram (negative: seeing them "
+            "makes it slow down); effect of the histogram: as played minus blind. |Δ|: mean absolute change of "
+            "the speed command and of the steer. Bands: bumper distance to the nearest agent ahead on the route "
+            "(vehicle or pedestrian; the policy does not observe it); the last row is the last "
+            f"{PRE_EVENT_S:g} s of every episode that ended by hitting a vehicle.")
+
+    def __init__(self, policy: PolicyFn, layout: ObservationLayout, dt_s: float) -> None:
+        if layout.n_lidar == 0:
+            raise ConfigError("probe: the policy has no LiDAR stream (lidar.n_bins = 0)")
+        super().__init__(policy, layout, dt_s)
+        self.lidar = layout.stream("lidar")
+
+    def inputs(self, env: BatchEnv, rows: Sequence[int], obs: Obs) -> dict[str, Obs]:
+        out = {v: np.array(obs, dtype=np.float32, copy=True) for v in self.VARIANTS}
+        out["no_agents"][:, self.lidar] = env.static_lidar(list(rows))
+        out["blind"][:, self.lidar] = 1.0
+        return out
+
+    def band_of(self, q: npt.NDArray[np.float32]) -> list[str | None]:
+        d = q[:, QUANTITY["agent_ahead_distance"]].astype(np.float64)
+        out: list[str | None] = [self.BANDS["none"]] * len(d)
+        for (lo, hi), label in zip(AGENT_BANDS_M, self.BANDS.values()):
+            for k in np.flatnonzero((d >= lo) & (d < hi)):
+                out[int(k)] = label
+        return out
+
+    def event_on_result(self, r: Mapping[str, Any]) -> bool:
+        return r.get("reason") == "collision" and r.get("collision_kind") == "vehicle"
+
+
+class LightProbe(Probe):
+    KIND = "light"
+    TITLE = "Red-light probe: the action at a red light and as if it were green"
+    VARIANTS = {"as_green": ("the red light", "red")}
+    BANDS = {f"{lo:g}-{hi:g}": f"red, {band_label(lo, hi)} to the line" for lo, hi in STOP_BANDS_M}
+    EVENT = ("pre-violation", f"last {PRE_EVENT_S:g} s before running a red light")
+    #: The quantity's code of a red light.
+    RED = 3
+    NOTE = ("The red-light probe (`coral probe run --kind light`): the evaluation list played as `coral eval` "
+            "plays it; on every step with a red light ahead the policy is also asked for its action at the same "
+            "state with the light shown green (the rules block's light state and stop-zone flag; the distance "
+            "to the light unchanged). Speed cmd: throttle − brake, mean over the band's steps (negative: "
+            "braking). Effect of the red light: the speed command as played minus the one on green (negative: "
+            "the red makes it slow down). |Δ|: mean absolute change of the speed command and of the steer. "
+            "Bands: distance to the red light's stop line (the policy observes the distance to the light's "
+            "trigger region, which ends 6 m before it); the last row is the last "
+            f"{PRE_EVENT_S:g} s before every red light run.")
+
+    def __init__(self, policy: PolicyFn, layout: ObservationLayout, dt_s: float) -> None:
+        super().__init__(policy, layout, dt_s)
+        self.light = layout.field("light_state")
+        self.zone = layout.field("stop_zone")
+
+    def inputs(self, env: BatchEnv, rows: Sequence[int], obs: Obs) -> dict[str, Obs]:
+        green = np.array(obs, dtype=np.float32, copy=True)
+        green[:, self.light] = np.array([0.0, 0.0, 1.0], dtype=np.float32)  # red, yellow, green
+        green[:, self.zone] = 0.0
+        return {"as_green": green}
+
+    def band_of(self, q: npt.NDArray[np.float32]) -> list[str | None]:
+        red = q[:, QUANTITY["light_state"]] == self.RED
+        d = q[:, QUANTITY["stop_line_distance"]].astype(np.float64)
+        out: list[str | None] = [None] * len(d)
+        for (lo, hi), label in zip(STOP_BANDS_M, self.BANDS.values()):
+            for k in np.flatnonzero(red & (d >= lo) & (d < hi)):
+                out[int(k)] = label
+        return out
+
+    def event_on_step(self, q: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
+        return np.asarray(q[:, QUANTITY["red_violation"]] > 0.5)
+
+
+#: The probes by kind.
+PROBES: dict[str, type[Probe]] = {p.KIND: p for p in (LidarProbe, LightProbe)}
+
+
+def probe_policy(kind: str, policy: PolicyFn, world: World, episodes: Sequence[str], *, config: Mapping[str, Any],
+                 stage: Mapping[str, Any] | None = None, n_envs: int = 16, threads: int = 0,
+                 progress: Progress | None = None) -> dict[str, Any]:
+    """Plays ``episodes`` with ``policy`` (as :func:`evaluate`) under probe
+    ``kind`` and returns its rows (one per band, then the pre-event window)
     and the episodes' results."""
+    if kind not in PROBES:
+        raise ConfigError(f"probe kind {kind!r}: expected one of {', '.join(PROBES)}")
     if getattr(policy, "observer", None) is not None:
-        raise ConfigError("probe: the policy builds its own observations (a camera baseline); the LiDAR probe "
-                          "needs a policy on the simulator's vector (CORAL)")
+        raise ConfigError("probe: the policy builds its own observations (a camera baseline); a probe needs a "
+                          "policy on the simulator's vector (CORAL)")
     layout = ObservationLayout.for_env({**getattr(policy, "env_config", {}), **dict(config)})
-    if layout.n_lidar == 0:
-        raise ConfigError("probe: the policy has no LiDAR stream (lidar.n_bins = 0)")
-    dt_s = float(json.loads(_default_config())["vehicle"]["dt_s"])
-    probe = LidarProbe(policy, layout.stream("lidar"), dt_s)
-    results = evaluate(policy, world, episodes, stage=stage, n_envs=n_envs, config=config, threads=threads,
-                       on_step=probe.on_step, on_result=probe.on_result,
-                       progress=progress)
-    return {"rows": probe.rows(), "results": results}
-
-
-def _default_config() -> str:
     from coral._sim import default_config
 
-    return default_config()
+    dt_s = float(json.loads(default_config())["vehicle"]["dt_s"])
+    probe = PROBES[kind](policy, layout, dt_s)
+    results = evaluate(policy, world, episodes, stage=stage, n_envs=n_envs, config=config, threads=threads,
+                       on_step=probe.on_step, on_result=probe.on_result, progress=progress)
+    return {"kind": kind, "rows": probe.rows(), "results": results}
 
 
 # -- the probe file and its table --------------------------------------------------
@@ -204,6 +315,8 @@ def read_probe(d: Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: not JSON ({e.msg})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT or not isinstance(doc.get("rows"), list):
         raise ConfigError(f"{p}: not a probe file of format {FORMAT}")
+    if doc.get("kind") not in PROBES:
+        raise ConfigError(f"{p}: probe kind {doc.get('kind')!r} is not one of {', '.join(PROBES)}")
     return doc
 
 
@@ -211,47 +324,32 @@ def _signed(v: float) -> str:
     return f"{v:+.3f}" if math.isfinite(v) else "—"
 
 
-def band_keys() -> dict[str, str]:
-    """Short names of the bands (``coral probe report --band``) -> their labels."""
-    keys = {f"{lo:g}-{hi:g}": band_label(lo, hi) for lo, hi in BANDS_M}
-    return {**keys, "none": NONE_BAND, "pre-collision": pre_collision_label()}
-
-
 def probe_table(docs: Sequence[tuple[str, Mapping[str, Any]]], bands: Sequence[str] | None = None) -> Table:
-    """One row per (policy, band) of the probe files ``docs`` (label, doc);
-    ``bands``: only these (short names of :func:`band_keys`), in the files'
-    order."""
-    keys = band_keys()
+    """One row per (policy, band) of the probe files ``docs`` (label, doc),
+    all of one kind; ``bands``: only these (short names of the kind's
+    ``BANDS`` and its ``EVENT``), in the files' order."""
+    kinds = {doc["kind"] for _, doc in docs}
+    if len(kinds) != 1:
+        raise ConfigError(f"probe report: probes of several kinds ({', '.join(sorted(kinds))}); one table is one kind")
+    probe = PROBES[kinds.pop()]
+    keys = {**probe.BANDS, probe.EVENT[0]: probe.EVENT[1]}
     unknown = [b for b in bands or [] if b not in keys]
     if unknown:
         raise ConfigError(f"probe bands {unknown}: expected some of {', '.join(keys)}")
     keep = {keys[b] for b in bands} if bands else set(keys.values())
-    cols = [Column("policy", "Policy", align="left"), Column("band", "Agent ahead", align="left"),
-            Column("steps", "Steps"),
-            Column("speed_cmd_seen", "Speed cmd", fmt=_signed),
-            Column("effect_no_agents", "Effect of the agents", fmt=_signed),
-            Column("effect_blind", "Effect of the histogram", fmt=_signed),
-            Column("abs_speed_cmd_diff_no_agents", "|Δ speed cmd|, agents", 3),
-            Column("abs_speed_cmd_diff_blind", "|Δ speed cmd|, histogram", 3),
-            Column("abs_steer_diff_no_agents", "|Δ steer|, agents", 3),
-            Column("abs_steer_diff_blind", "|Δ steer|, histogram", 3)]
+    cols = [Column("policy", "Policy", align="left"), Column("band", "Band", align="left"), Column("steps", "Steps"),
+            Column("speed_cmd_seen", "Speed cmd", fmt=_signed)]
+    for v, (what, _) in probe.VARIANTS.items():
+        cols.append(Column(f"effect_{v}", f"Effect of {what}", fmt=_signed))
+    for v, (_, short) in probe.VARIANTS.items():
+        cols.append(Column(f"abs_speed_cmd_diff_{v}", f"|Δ speed cmd|, {short}", 3))
+    for v, (_, short) in probe.VARIANTS.items():
+        cols.append(Column(f"abs_steer_diff_{v}", f"|Δ steer|, {short}", 3))
     rows = []
     for label, doc in docs:
         for r in doc["rows"]:
             if r["band"] not in keep:
                 continue
-            band = r["band"] if "collisions" not in r else f"{r['band']} ({r['collisions']} collisions)"
+            band = r["band"] if "events" not in r else f"{r['band']} ({r['events']} times)"
             rows.append({**r, "policy": label, "band": band})
-    notes = [
-        "The LiDAR probe (`coral probe run`): the evaluation list played as `coral eval` plays it; on every "
-        "step the policy is also asked for its action at the same state with two other LiDAR streams: the "
-        "static scene's scan from the same pose (the other road users taken out) and a blind one (every bin "
-        "1.0: nothing within the 30 m range, a state it never met in training). Speed cmd: throttle − brake, "
-        "mean over the band's steps (negative: braking). Effect of the agents: the speed command as played "
-        "minus the one without the road users in the histogram (negative: seeing them makes it slow down); "
-        "effect of the histogram: as played minus blind. |Δ|: mean absolute change of the speed command and "
-        "of the steer. Bands: bumper distance to the nearest agent ahead on the route (vehicle or pedestrian; "
-        f"the policy does not observe it); the last row is the last {PRE_COLLISION_S:g} s of every episode "
-        "that ended by hitting a vehicle.",
-    ]
-    return Table("lidar_probe", "LiDAR probe: the action with the histogram and without it", cols, rows, notes)
+    return Table(f"{probe.KIND}_probe", probe.TITLE, cols, rows, [probe.NOTE])
