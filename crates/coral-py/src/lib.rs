@@ -543,7 +543,7 @@ impl PyBatchEnv {
     /// static scene alone (no other road user), (len(rows), n_bins): the
     /// observation's LiDAR stream with the traffic taken out.
     fn static_lidar<'py>(&mut self, py: Python<'py>, rows: Vec<usize>) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        let bins = if self.inner.n_envs() > 0 { self.inner.env(0).config().lidar.n_bins } else { 0 };
+        let bins = self.inner.env(0).config().lidar.n_bins; // a batch has at least one env
         let a = PyArray2::zeros(py, [rows.len(), bins], false);
         {
             let mut w = a.readwrite();
