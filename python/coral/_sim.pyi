@@ -23,6 +23,7 @@ __all__ = [
     "observation_layout",
     "default_config",
     "check_config",
+    "benchmark_traffic",
     "derive_seed",
     "collision_kinds",
     "_after_fork_in_child",

@@ -309,7 +309,7 @@ def _probe_report(args: argparse.Namespace) -> int:
 
 
 def _add_probe_parser(sub: Any) -> None:
-    """``coral probe run|report``: does a policy use its LiDAR histogram?"""
+    """``coral probe run|report``: what a policy does with an input (its LiDAR, a red light)."""
     pr = sub.add_parser("probe", help="what a policy does with an input: its actions with the input changed")
     psub = pr.add_subparsers(dest="probe_command", required=True)
     r = psub.add_parser(

@@ -38,7 +38,7 @@ from typing import Any, ClassVar, Mapping, Sequence
 import numpy as np
 import numpy.typing as npt
 
-from coral._sim import BatchEnv, ConfigError, World
+from coral._sim import BatchEnv, ConfigError, World, default_config
 from coral.common.atomic import write_text
 from coral.common.progress import Progress
 from coral.evaluation.protocol import act, evaluate
@@ -130,7 +130,7 @@ class Probe:
     NOTE: ClassVar[str]
 
     def __init__(self, policy: PolicyFn, layout: ObservationLayout, dt_s: float) -> None:
-        self.policy, self.layout = policy, layout
+        self.policy = policy
         names = tuple(self.VARIANTS)
         self.sums = {label: _Sums(names) for label in self.BANDS.values()}
         self.pre_event = _Sums(names)
@@ -288,8 +288,6 @@ def probe_policy(kind: str, policy: PolicyFn, world: World, episodes: Sequence[s
         raise ConfigError("probe: the policy builds its own observations (a camera baseline); a probe needs a "
                           "policy on the simulator's vector (CORAL)")
     layout = ObservationLayout.for_env({**getattr(policy, "env_config", {}), **dict(config)})
-    from coral._sim import default_config
-
     dt_s = float(json.loads(default_config())["vehicle"]["dt_s"])
     probe = PROBES[kind](policy, layout, dt_s)
     results = evaluate(policy, world, episodes, stage=stage, n_envs=n_envs, config=config, threads=threads,
