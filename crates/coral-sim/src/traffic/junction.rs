@@ -98,7 +98,10 @@ impl Obb {
     #[inline]
     pub fn overlaps(&self, o: &Obb) -> bool {
         let d = o.center - self.center;
-        let r = self.radius_m() + o.radius_m();
+        // hl + hw bounds each box's radius without the hypot, which cost
+        // more than the rest of the test for the far boxes (most of them:
+        // the ego is tested against every body each step).
+        let r = self.half_length_m + self.half_width_m + o.half_length_m + o.half_width_m;
         if d.norm_squared() > r * r {
             return false;
         }

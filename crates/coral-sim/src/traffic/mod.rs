@@ -97,6 +97,7 @@
 
 pub mod idm;
 pub mod junction;
+mod near;
 pub mod parking;
 pub mod pedestrian;
 pub mod spawn;
@@ -114,7 +115,8 @@ use crate::vehicle::Footprint;
 pub use idm::IdmParams;
 use junction::{ConflictTable, Obb};
 use parking::ParkingTable;
-use pedestrian::{GapVehicle, PedParams, Pedestrians, WalkTable, PEDESTRIAN_HEIGHT_M, PEDESTRIAN_RADIUS_M};
+use near::NearPoints;
+use pedestrian::{GapVehicle, GapVehicles, PedParams, Pedestrians, WalkTable, PEDESTRIAN_HEIGHT_M, PEDESTRIAN_RADIUS_M};
 use spawn::SpawnTable;
 use crate::scene::Scene;
 
@@ -688,9 +690,12 @@ pub struct Traffic {
     /// rest the pedestrians'.
     n_vehicle_bodies: usize,
     /// Scratch: the vehicles the pedestrians' gap rule looks at.
-    gap: Vec<GapVehicle>,
+    gap: GapVehicles,
     /// Scratch: lanes under a pedestrian.
     ped_hits: Vec<LaneHit>,
+    /// Every pedestrian's centre after this step's walk: an NPC's check for
+    /// pedestrians beside it first asks whether any is near at all.
+    ped_centres: NearPoints,
     /// Driving lanes under each pedestrian on a road and under its preview
     /// point, as of the last step (pedestrian index, hit), in the order
     /// pedestrian, point, `Map::lanes_at`: the ego's pedestrian ahead (its
@@ -742,8 +747,9 @@ impl Traffic {
             peds: Pedestrians::default(),
             ped_rng: ChaCha8Rng::seed_from_u64(0),
             n_vehicle_bodies: 0,
-            gap: Vec::new(),
+            gap: GapVehicles::default(),
             ped_hits: Vec::new(),
+            ped_centres: NearPoints::default(),
             ped_road_hits: Vec::new(),
             lane_first_occ: Vec::new(),
             ped_yaw: Vec::new(),
@@ -832,6 +838,7 @@ impl Traffic {
         self.n_vehicle_bodies = 0;
         self.ped_ahead = None;
         self.ped_road_hits.clear();
+        self.ped_centres.clear();
         self.ego_n_granted = 0;
         self.ego_n_occupied = 0;
         self.ego_request_step = u32::MAX;
@@ -884,11 +891,12 @@ impl Traffic {
             };
             self.peds.reset(map, walk, counts.pedestrians, &mut self.ped_rng, &blocked);
             let n = self.npcs.len();
-            self.gap.reserve((n + 1).saturating_sub(self.gap.capacity()));
+            self.gap.reserve(n + 1);
             self.ped_hits.reserve(16usize.saturating_sub(self.ped_hits.capacity()));
             let cap = 2 * 16 * self.peds.peds.len();
             self.ped_road_hits.reserve(cap.saturating_sub(self.ped_road_hits.capacity()));
             self.ped_yaw.reserve(self.peds.peds.len().saturating_sub(self.ped_yaw.capacity()));
+            self.ped_centres.reserve(self.peds.peds.len());
             // Each pedestrian on a crossing: two points, a few lanes each.
             let cap = 2 * n + 16 + 8 * self.peds.peds.len();
             self.occ.reserve(cap.saturating_sub(self.occ.capacity()));
@@ -1187,6 +1195,11 @@ impl Traffic {
         let reach = self.body_radius_m + r + ds;
         let now = Obb { center: n.pos, dir: n.dir, half_length_m: hl, half_width_m: hw };
         let mut next: Option<Obb> = None;
+        // None within `reach`: none can pass the distance test below, and
+        // most NPCs have none.
+        if !self.ped_centres.any_within(n.pos, reach) {
+            return false;
+        }
         for ped in &self.peds.peds {
             if (ped.pos - n.pos).norm_squared() > reach * reach {
                 continue;
@@ -1400,8 +1413,10 @@ impl Traffic {
                 let body = Obb { center: n.pos, dir: n.dir, half_length_m: hl, half_width_m: self.half_width_m };
                 self.gap.push(GapVehicle { body, speed_mps: n.v });
             }
+            self.gap.finish();
             let pp = PedParams { jaywalk_per_min: self.cfg.jaywalk_per_min, crossing_gap_s: self.cfg.crossing_gap_s };
             self.peds.step(map, tables.walk(map), &mut self.ped_rng, &pp, dt_s, time_s, light_offsets_s, &self.gap);
+            self.ped_centres.set(self.peds.peds.iter().map(|p| p.pos));
             self.find_pedestrian_road_hits(map, tables.walk(map));
             self.ped_ahead = self.find_pedestrian_ahead(ego, route);
         }

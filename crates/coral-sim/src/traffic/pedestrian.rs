@@ -68,6 +68,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::geom::Vec2;
 use super::junction::Obb;
+use super::near::NearPoints;
 use crate::map::{LaneHit, LaneId, LaneType, LightState, Map, Surface};
 
 /// A pedestrian's body: a circle of this radius, m.
@@ -425,6 +426,40 @@ pub(crate) struct GapVehicle {
     pub speed_mps: f64,
 }
 
+/// The vehicles the pedestrians look at, with their centres also as
+/// [`NearPoints`]: a pedestrian first asks whether any is near at all and
+/// looks at the boxes only when one is (most pedestrians have none near).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct GapVehicles {
+    list: Vec<GapVehicle>,
+    centres: NearPoints,
+    /// The largest `half_length + half_width` in the list, m.
+    loose_m: f64,
+}
+
+impl GapVehicles {
+    pub(crate) fn clear(&mut self) {
+        self.list.clear();
+        self.centres.clear();
+        self.loose_m = 0.0;
+    }
+
+    pub(crate) fn reserve(&mut self, n: usize) {
+        self.list.reserve(n.saturating_sub(self.list.capacity()));
+        self.centres.reserve(n);
+    }
+
+    pub(crate) fn push(&mut self, v: GapVehicle) {
+        self.loose_m = self.loose_m.max(v.body.half_length_m + v.body.half_width_m);
+        self.list.push(v);
+    }
+
+    /// Lays out the centres; call after the last push of a step.
+    pub(crate) fn finish(&mut self) {
+        self.centres.set(self.list.iter().map(|v| v.body.center));
+    }
+}
+
 /// Distance from `p` to the segment `a -> b`, m.
 fn dist_to_segment(p: Vec2, a: Vec2, b: Vec2) -> f64 {
     let ab = b - a;
@@ -443,9 +478,13 @@ pub(crate) struct PedParams {
 /// Whether a step from `from` to `to` would bring the pedestrian nearer a
 /// vehicle body it is within [`BODY_CLEAR_M`] of (a step away is always
 /// allowed, so that neither side can hold the other forever).
-fn steps_into(vehicles: &[GapVehicle], from: Vec2, to: Vec2) -> bool {
+fn steps_into(vehicles: &GapVehicles, from: Vec2, to: Vec2) -> bool {
     let r = PEDESTRIAN_RADIUS_M + BODY_CLEAR_M;
-    vehicles.iter().any(|v| {
+    // The far test below, with the largest body, for all at once.
+    if !vehicles.centres.any_within(to, vehicles.loose_m + r + 1.0) {
+        return false;
+    }
+    vehicles.list.iter().any(|v| {
         // Farther from the centre than the box's corners reach (hl + hw
         // bounds their radius; the metre covers rounding): `to` is out of
         // `r` of the body, and most vehicles are, so the two box distances
@@ -459,8 +498,8 @@ fn steps_into(vehicles: &[GapVehicle], from: Vec2, to: Vec2) -> bool {
     })
 }
 
-fn gap_clear(a: Vec2, b: Vec2, vehicles: &[GapVehicle], p: &PedParams) -> bool {
-    vehicles.iter().all(|v| dist_to_segment(v.body.center, a, b) > v.body.half_length_m + 1.0 + v.speed_mps.max(0.0) * p.crossing_gap_s)
+fn gap_clear(a: Vec2, b: Vec2, vehicles: &GapVehicles, p: &PedParams) -> bool {
+    vehicles.list.iter().all(|v| dist_to_segment(v.body.center, a, b) > v.body.half_length_m + 1.0 + v.speed_mps.max(0.0) * p.crossing_gap_s)
 }
 
 /// The pedestrians of one env.
@@ -510,7 +549,7 @@ impl Pedestrians {
         dt_s: f64,
         time_s: f64,
         light_offsets_s: &[f64],
-        vehicles: &[GapVehicle],
+        vehicles: &GapVehicles,
     ) {
         let jay_p = 1.0 - (-p.jaywalk_per_min / 60.0 * dt_s).exp();
         for i in 0..self.peds.len() {
