@@ -106,12 +106,21 @@ fn planning(c: &mut Criterion) {
             black_box(planner.plan(a, z, 2.0).unwrap())
         })
     });
-    // Corner to opposite corner: the longest searches on the grid.
-    let scratch = &mut Vec::new();
-    let far_a = m.driving_lane_at(&Vec2::new(40.0, -1.75), 0.0, scratch).unwrap().0;
-    let far_b = m.driving_lane_at(&Vec2::new(560.0 - 1.75, 540.0), -std::f64::consts::FRAC_PI_2, scratch).unwrap().0;
+    // Corner to opposite corner: the longest searches on the grid, between
+    // the driving lanes whose midpoints lie nearest the bounding box's
+    // lower-left and upper-right corners (found, not hard-coded, so that
+    // the bench follows the town's layout).
+    let (lo, hi) = m.bounds();
+    let nearest = |c: Vec2| {
+        m.driving_lanes()
+            .map(|l| (l.id, 0.5 * l.length(), (l.centerline.point_at(0.5 * l.length()) - c).norm()))
+            .min_by(|a, b| a.2.total_cmp(&b.2))
+            .expect("the grid town has driving lanes")
+    };
+    let (far_a, far_b) = (nearest(lo), nearest(hi));
+    planner.plan((far_a.0, far_a.1), (far_b.0, far_b.1), 2.0).expect("corner lanes connect");
     g.bench_function("plan_corner_to_corner", |b| {
-        b.iter(|| black_box(planner.plan((far_a.lane, far_a.s), (far_b.lane, far_b.s), 2.0).unwrap()))
+        b.iter(|| black_box(planner.plan((far_a.0, far_a.1), (far_b.0, far_b.1), 2.0).unwrap()))
     });
     let sampler = EpisodeSampler::new(&m, SamplerConfig::default()).unwrap();
     let mut seed = 0u64;

@@ -2,7 +2,10 @@
 //!
 //! A grid beats a tree here: lane segments are short and evenly spread over
 //! the map, so a fixed cell size gives a handful of candidates per query with
-//! one division per axis and no traversal.
+//! one division per axis and no traversal. Each cell also holds its items'
+//! boxes, so that a query skips the items whose box misses the point
+//! without touching their lanes (scattered over the heap: the point tests
+//! were bound by those cache misses).
 
 use crate::geom::Vec2;
 
@@ -18,6 +21,20 @@ impl Entry {
     pub const JUNCTION: u32 = u32::MAX;
 }
 
+/// Widening of the stored boxes, m: they are f32 offsets from the grid's
+/// corner, which round by under a millimetre over any map up to 100 km
+/// across, so the widened box holds every point its exact box holds.
+const BOX_MARGIN_M: f64 = 0.1;
+
+/// An entry in a cell, with its box (offsets from the grid's `min`, widened
+/// by [`BOX_MARGIN_M`]).
+#[derive(Debug, Clone, Copy)]
+struct Item {
+    entry: Entry,
+    lo: [f32; 2],
+    hi: [f32; 2],
+}
+
 #[derive(Debug, Clone)]
 pub struct Grid {
     pub min: Vec2,
@@ -26,7 +43,7 @@ pub struct Grid {
     pub ny: usize,
     /// CSR layout: entries of cell c are `items[starts[c]..starts[c + 1]]`.
     starts: Vec<u32>,
-    items: Vec<Entry>,
+    items: Vec<Item>,
 }
 
 impl Grid {
@@ -55,13 +72,19 @@ impl Grid {
         }
         let starts = counts.clone();
         let mut fill = counts;
-        let mut items = vec![Entry { lane: 0, segment: 0 }; *starts.last().unwrap() as usize];
+        let blank = Item { entry: Entry { lane: 0, segment: 0 }, lo: [0.0; 2], hi: [0.0; 2] };
+        let mut items = vec![blank; *starts.last().unwrap() as usize];
         for (e, lo, hi) in boxes {
             let (x0, y0, x1, y1) = range(lo, hi);
+            let item = Item {
+                entry: *e,
+                lo: [(lo.x - min.x - BOX_MARGIN_M) as f32, (lo.y - min.y - BOX_MARGIN_M) as f32],
+                hi: [(hi.x - min.x + BOX_MARGIN_M) as f32, (hi.y - min.y + BOX_MARGIN_M) as f32],
+            };
             for cy in y0..=y1 {
                 for cx in x0..=x1 {
                     let c = cy * nx + cx;
-                    items[fill[c] as usize] = *e;
+                    items[fill[c] as usize] = item;
                     fill[c] += 1;
                 }
             }
@@ -69,11 +92,19 @@ impl Grid {
         Grid { min, cell_m, nx, ny, starts, items }
     }
 
-    /// Candidates whose boxes overlap the cell holding `p` (empty outside).
+    /// Candidates whose boxes (widened a little) hold `p`, in the cell's
+    /// order (nothing outside the grid).
     #[inline]
-    pub fn candidates(&self, p: &Vec2) -> &[Entry] {
-        let fx = (p.x - self.min.x) / self.cell_m;
-        let fy = (p.y - self.min.y) / self.cell_m;
+    pub fn candidates(&self, p: &Vec2) -> impl Iterator<Item = &Entry> + '_ {
+        let (dx, dy) = (p.x - self.min.x, p.y - self.min.y);
+        let (qx, qy) = (dx as f32, dy as f32);
+        self.cell(dx, dy).iter().filter(move |it| qx >= it.lo[0] && qx <= it.hi[0] && qy >= it.lo[1] && qy <= it.hi[1]).map(|it| &it.entry)
+    }
+
+    /// The items of the cell holding the point `(dx, dy)` from `min`.
+    fn cell(&self, dx: f64, dy: f64) -> &[Item] {
+        let fx = dx / self.cell_m;
+        let fy = dy / self.cell_m;
         if !(fx >= 0.0 && fy >= 0.0) {
             return &[];
         }

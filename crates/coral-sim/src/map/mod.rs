@@ -395,7 +395,7 @@ impl Map {
 
     /// Whether `p` lies inside a junction's outline.
     pub fn junction_at(&self, p: &Vec2) -> Option<u32> {
-        self.grid.candidates(p).iter().find_map(|e| {
+        self.grid.candidates(p).find_map(|e| {
             (e.segment == Entry::JUNCTION && convex_contains(&self.junctions[e.lane as usize].outline, p))
                 .then_some(e.lane)
         })
