@@ -14,26 +14,8 @@ use coral_sim::config::EnvConfig;
 use coral_sim::lidar::{Lidar, LidarConfig};
 use coral_sim::traffic::AgentBody;
 use coral_sim::world::World;
-use common::{batch, timed_steps};
+use common::{batch, pedestrian_cfg, timed_steps, traffic_cfg, PEDESTRIANS, VEHICLES};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-
-const VEHICLES: f64 = 30.0;
-const PEDESTRIANS: f64 = 20.0;
-
-fn traffic_cfg(w: &World) -> EnvConfig {
-    let mut cfg = EnvConfig::default();
-    let km = w.traffic_tables(0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m).spawn.driving_km;
-    cfg.traffic.vehicles_per_km = VEHICLES / km;
-    cfg
-}
-
-fn pedestrian_cfg(w: &World) -> EnvConfig {
-    let mut cfg = traffic_cfg(w);
-    let t = w.traffic_tables(0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m);
-    cfg.traffic.pedestrians_per_km = PEDESTRIANS / t.walk(&w.map).sidewalk_km;
-    cfg.traffic.jaywalk_per_min = 1.0;
-    cfg
-}
 
 fn bench_traffic(c: &mut Criterion) {
     let w = Arc::new(World::town(coral_sim::town::DEFAULT_PRESET, 0).expect("default town builds"));

@@ -18,12 +18,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use coral_sim::agents::AutopilotParams;
-use coral_sim::batch::{BatchEnv, EpisodeSource};
-use coral_sim::config::EnvConfig;
 use coral_sim::world::World;
 
+// The bench's own batch set-up and traffic workload, so the two cannot drift.
+#[path = "../benches/common/mod.rs"]
+mod common;
+
 const N: usize = 64;
-const WARM_UP_STEPS: usize = 100;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let steps: usize = match std::env::args().nth(1) {
@@ -31,25 +32,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         Some(s) => s.parse().map_err(|e| format!("steps: {s:?} is not a count ({e})"))?,
     };
     let world = Arc::new(World::town(coral_sim::town::DEFAULT_PRESET, 0)?);
-    let mut cfg = EnvConfig::default();
-    let tables = world.traffic_tables(0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m);
-    cfg.traffic.vehicles_per_km = 30.0 / tables.spawn.driving_km;
-    cfg.traffic.pedestrians_per_km = 20.0 / tables.walk(&world.map).sidewalk_km;
-    cfg.traffic.jaywalk_per_min = 1.0;
-    let mut batch = BatchEnv::new(world.clone(), cfg, N, 1, EpisodeSource::Sampled { base_seed: 7 })?;
-    batch.reset(None)?;
-    let mut actions = vec![0.0f32; 3 * N];
+    // Already driven 100 steps by the autopilot, on one thread.
+    let (mut batch, mut actions) = common::batch(&world, common::pedestrian_cfg(&world), N, 1);
     let mut stepping = std::time::Duration::ZERO;
-    for k in 0..WARM_UP_STEPS + steps {
+    for _ in 0..steps {
         batch.autopilot_actions(&AutopilotParams::default(), &mut actions)?;
         let t = Instant::now();
         batch.step(&actions)?;
-        if k >= WARM_UP_STEPS {
-            stepping += t.elapsed();
-        }
+        stepping += t.elapsed();
     }
     let hash = batch.obs().iter().fold(0u64, |h, x| h.wrapping_mul(31).wrapping_add(x.to_bits() as u64));
     let mean_us = 1e6 * stepping.as_secs_f64() / steps.max(1) as f64;
-    println!("{steps} batch steps after {WARM_UP_STEPS}: {mean_us:.1} us each; observation hash {hash:016x}");
+    println!("{steps} batch steps after 100: {mean_us:.1} us each; observation hash {hash:016x}");
     Ok(())
 }

@@ -1,4 +1,7 @@
-//! Batch set-up and timing shared by the step and camera benchmarks.
+//! Batch set-up and timing shared by the step, camera and traffic
+//! benchmarks, and the traffic workload (also `examples/traffic_profile`'s,
+//! which includes this file). Not every includer uses every item.
+#![allow(dead_code)]
 
 use std::hint::black_box;
 use std::sync::Arc;
@@ -34,4 +37,25 @@ pub fn timed_steps(b: &mut BatchEnv, acts: &mut [f32], iters: u64) -> Duration {
         total += t.elapsed();
     }
     total
+}
+
+/// NPC vehicles and pedestrians per env in the traffic workload.
+pub const VEHICLES: f64 = 30.0;
+pub const PEDESTRIANS: f64 = 20.0;
+
+/// The default config with [`VEHICLES`] NPCs per env on `w`.
+pub fn traffic_cfg(w: &World) -> EnvConfig {
+    let mut cfg = EnvConfig::default();
+    let km = w.traffic_tables(0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m).spawn.driving_km;
+    cfg.traffic.vehicles_per_km = VEHICLES / km;
+    cfg
+}
+
+/// [`traffic_cfg`] with [`PEDESTRIANS`] pedestrians per env besides.
+pub fn pedestrian_cfg(w: &World) -> EnvConfig {
+    let mut cfg = traffic_cfg(w);
+    let t = w.traffic_tables(0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m);
+    cfg.traffic.pedestrians_per_km = PEDESTRIANS / t.walk(&w.map).sidewalk_km;
+    cfg.traffic.jaywalk_per_min = 1.0;
+    cfg
 }

@@ -65,12 +65,6 @@ impl Obb {
         Obb { center, dir: heading_vec(yaw_rad), half_length_m, half_width_m }
     }
 
-    /// Radius of the circle about the centre that holds the box, m.
-    #[inline]
-    pub fn radius_m(&self) -> f64 {
-        self.half_length_m.hypot(self.half_width_m)
-    }
-
     /// The four corners: front right, front left, rear left, rear right.
     pub fn corners(&self) -> [Vec2; 4] {
         let f = self.dir * self.half_length_m;

@@ -441,7 +441,6 @@ impl GapVehicles {
     pub(crate) fn clear(&mut self) {
         self.list.clear();
         self.centres.clear();
-        self.loose_m = 0.0;
     }
 
     pub(crate) fn reserve(&mut self, n: usize) {
@@ -450,13 +449,14 @@ impl GapVehicles {
     }
 
     pub(crate) fn push(&mut self, v: GapVehicle) {
-        self.loose_m = self.loose_m.max(v.body.half_length_m + v.body.half_width_m);
         self.list.push(v);
     }
 
-    /// Lays out the centres; call after the last push of a step.
+    /// Lays out the centres and the largest reach; call after the last
+    /// push of a step.
     pub(crate) fn finish(&mut self) {
         self.centres.set(self.list.iter().map(|v| v.body.center));
+        self.loose_m = self.list.iter().fold(0.0, |m, v| m.max(v.body.half_length_m + v.body.half_width_m));
     }
 }
 
