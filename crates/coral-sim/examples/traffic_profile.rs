@@ -1,6 +1,7 @@
 //! A fixed workload for profilers: the traffic bench's batch (N = 64 envs
 //! on the default town, 30 NPC vehicles and 20 pedestrians each, driven by
-//! the autopilot), stepped on one thread.
+//! the autopilot), stepped on one thread. Arguments: steps (200), threads
+//! (1; 0 is rayon's global pool), envs (64).
 //!
 //! ```text
 //! cargo build --release -p coral-sim --example traffic_profile
@@ -24,16 +25,23 @@ use coral_sim::world::World;
 #[path = "../benches/common/mod.rs"]
 mod common;
 
-const N: usize = 64;
+/// Positional argument `k` as a count, `default` when absent.
+fn count_arg(k: usize, name: &str, default: usize) -> Result<usize, String> {
+    match std::env::args().nth(k) {
+        None => Ok(default),
+        Some(s) => s.parse().map_err(|e| format!("{name}: {s:?} is not a count ({e})")),
+    }
+}
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let steps: usize = match std::env::args().nth(1) {
-        None => 200,
-        Some(s) => s.parse().map_err(|e| format!("steps: {s:?} is not a count ({e})"))?,
-    };
+    let steps = count_arg(1, "steps", 200)?;
+    let threads = count_arg(2, "threads", 1)?;
+    // Fewer envs than the bench's 64 show what the cache costs: the
+    // instructions per env step stay the same, the time does not.
+    let n_envs = count_arg(3, "envs", 64)?;
     let world = Arc::new(World::town(coral_sim::town::DEFAULT_PRESET, 0)?);
-    // Already driven 100 steps by the autopilot, on one thread.
-    let (mut batch, mut actions) = common::batch(&world, common::pedestrian_cfg(&world), N, 1);
+    // Already driven 100 steps by the autopilot.
+    let (mut batch, mut actions) = common::batch(&world, common::pedestrian_cfg(&world), n_envs, threads);
     let mut stepping = std::time::Duration::ZERO;
     for _ in 0..steps {
         batch.autopilot_actions(&AutopilotParams::default(), &mut actions)?;
