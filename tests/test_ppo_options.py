@@ -2,13 +2,15 @@
 distributions (ppo.action_dist) and action spaces (ppo.action_space):
 densities against closed forms and torch.distributions, samples inside the
 box, the deterministic action, the steer/accel mapping, and train -> save
--> load -> eval with each; the reward normalizer's clip (ppo.clip_reward)."""
+-> load -> eval with each; the reward normalizer's clip (ppo.clip_reward);
+the limit on an update's KL divergence (ppo.target_kl)."""
 
 from __future__ import annotations
 
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -208,6 +210,29 @@ def test_clip_reward_reaches_the_normalizer(tmp_path: Path) -> None:
     assert load_config().ppo.clip_reward == 10.0, "the paper config keeps SB3's default"
     with pytest.raises(ConfigError, match="ppo.clip_reward = 0.0: must be > 0"):
         load_config(overrides={"ppo.clip_reward": 0.0})
+
+
+def test_target_kl_stops_an_update_early_and_travels_with_the_model(tmp_path: Path) -> None:
+    from stable_baselines3 import PPO
+
+    from coral.systems.models import MODEL_FILE
+
+    def updates(run: Path) -> tuple[int, Any]:
+        model = PPO.load(run / "final" / MODEL_FILE, device="cpu")
+        return model._n_updates, model.target_kl
+
+    # Two rollouts of two epochs: four epochs without a limit; with a limit
+    # no update can stay under, each rollout's update stops after its first.
+    free, tight = tmp_path / "free", tmp_path / "tight"
+    train(RunSpec(config=load_config(overrides=TINY), map="compact", out=free, seed=0, total_steps=1024,
+                  progress=False))
+    train(RunSpec(config=load_config(overrides={**TINY, "ppo.target_kl": 1e-12}), map="compact", out=tight, seed=0,
+                  total_steps=1024, progress=False))
+    assert updates(free) == (4, None)
+    assert updates(tight) == (2, 1e-12)
+    assert load_config().ppo.target_kl == math.inf, "the paper config keeps SB3's default (no limit)"
+    with pytest.raises(ConfigError, match="ppo.target_kl = 0.0: must be > 0"):
+        load_config(overrides={"ppo.target_kl": 0.0})
 
 
 # -- the exploration prior (ppo.exploration_prior) --------------------------------------------------

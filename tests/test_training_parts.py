@@ -324,6 +324,7 @@ TUNED = [
     ("coral-accel.toml", "coral.toml", "ppo.action_space"),
     ("coral-beta.toml", "coral-accel.toml", "ppo.action_dist"),
     ("coral-squashed.toml", "coral-accel.toml", "ppo.action_dist"),
+    ("coral-squashed-kl.toml", "coral-squashed.toml", "ppo.target_kl"),
     ("coral-clipinf.toml", "coral.toml", "ppo.clip_reward"),
     ("coral-1env.toml", "coral.toml", "train.n_envs"),
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),

@@ -73,6 +73,10 @@ class Ppo:
     #: 0: off, the paper) and the seconds before a bad episode end it covers.
     exploration_prior: float = 0.0
     exploration_prior_s: float = 5.0
+    #: SB3's ``target_kl``: an update's epochs stop once the approximate KL
+    #: divergence from the rollout's policy passes 1.5 x this (``inf``: no
+    #: limit, SB3's default and the paper's).
+    target_kl: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -405,6 +409,8 @@ def _validate(c: Config, src: str) -> None:
         raise bad("ppo.exploration_prior_s", c.ppo.exploration_prior_s, "must be > 0 (seconds)")
     if not c.ppo.clip_reward > 0:
         raise bad("ppo.clip_reward", c.ppo.clip_reward, "must be > 0 (inf: no clip)")
+    if not c.ppo.target_kl > 0:
+        raise bad("ppo.target_kl", c.ppo.target_kl, "must be > 0 (inf: no limit)")
     if c.ppo.action_dist not in ACTION_DISTS:
         raise bad("ppo.action_dist", c.ppo.action_dist, f"one of {', '.join(ACTION_DISTS)}")
     if c.ppo.action_space not in ACTION_SPACE_NAMES:

@@ -20,6 +20,7 @@ checkpoint with the same global step, stage and normalization statistics.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import sys
 from dataclasses import dataclass
@@ -269,6 +270,7 @@ def train(run: RunSpec) -> Path:
             policy, env, learning_rate=p.learning_rate, n_steps=p.n_steps // n_envs, batch_size=p.batch_size,
             n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
             ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm,
+            target_kl=None if math.isinf(p.target_kl) else p.target_kl,
             policy_kwargs={**system.policy_kwargs(cfg, vec.layout), "log_std_init": p.log_std_init,
                            **dist_kwargs},
             tensorboard_log=tb, seed=run.seed, device="cpu",
