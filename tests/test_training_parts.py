@@ -325,6 +325,7 @@ TUNED = [
     ("coral-beta.toml", "coral-accel.toml", "ppo.action_dist"),
     ("coral-squashed.toml", "coral-accel.toml", "ppo.action_dist"),
     ("coral-squashed-kl.toml", "coral-squashed.toml", "ppo.target_kl"),
+    ("coral-kl.toml", "coral.toml", "ppo.target_kl"),
     ("coral-clipinf.toml", "coral.toml", "ppo.clip_reward"),
     ("coral-1env.toml", "coral.toml", "train.n_envs"),
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),
