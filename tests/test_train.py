@@ -56,6 +56,43 @@ def test_run_passes_all_stages_and_records_them(run_dir: Path) -> None:
     assert any((run_dir / "tb").rglob("events.out.tfevents.*"))
 
 
+def test_progress_rows_carry_the_last_updates_size(run_dir: Path) -> None:
+    import math
+
+    from coral.training.callbacks import UPDATE_COLUMNS
+
+    got = rows(run_dir / "progress.csv")
+    # No update before the first rollout; after it every row has one.
+    assert all(got[0][c] == "" for c in UPDATE_COLUMNS)
+    for r in got[1:]:
+        kl, clip = float(r["approx_kl"]), float(r["clip_fraction"])
+        assert math.isfinite(kl) and kl >= -1e-6 and 0.0 <= clip <= 1.0 and math.isfinite(float(r["entropy_loss"]))
+
+
+def test_a_progress_file_begun_with_other_columns_keeps_them(tmp_path: Path) -> None:
+    from coral.training.callbacks import append_progress
+
+    p = tmp_path / "progress.csv"
+    p.write_text("global_step,stage\n2048,0\n")
+    append_progress(p, {"global_step": 4096, "stage": 1, "approx_kl": 0.01}, ["global_step", "stage", "approx_kl"])
+    assert p.read_text() == "global_step,stage\n2048,0\n4096,1\n"
+
+
+def test_training_warns_of_an_update_that_moves_the_policy_far(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    # A learning rate a thousand times the paper's: the first update moves
+    # the policy by far more than PPO's clip allows.
+    cfg = load_config(overrides={**TINY, "train.stage_eval_episodes": 0, "train.checkpoint_every_steps": 0,
+                                 "ppo.learning_rate": 0.3})
+    train(RunSpec(config=cfg, map="compact", out=tmp_path / "far", seed=0, total_steps=6144, progress=True))
+    err = capsys.readouterr().err
+    kls = [float(r["approx_kl"]) for r in rows(tmp_path / "far" / "progress.csv")[1:]]
+    assert max(kls) > 1.0, kls
+    assert "the last PPO update moved the policy far" in err
+    # Once per stage at most.
+    assert err.count("moved the policy far") <= 5
+
+
 def test_resume_continues_from_the_newest_checkpoint(run_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "resumed"
     shutil.copytree(run_dir, out)

@@ -55,9 +55,22 @@ def divergence(policy: Any, out: Path, step: int) -> TrainingDiverged | None:
                             f"{out / 'checkpoints'}, none is written after this")
 
 
+#: How far the PPO update before a progress row's rollout moved the policy
+#: (stable-baselines3's train/ values; empty before the process's first
+#: update, so also in the first row after a resume): the
+#: signs of an unstable learner, kept with the run's small files, which do
+#: not include its TensorBoard log.
+UPDATE_COLUMNS = ["approx_kl", "clip_fraction", "entropy_loss"]
+
+#: An update's approximate KL divergence above which training warns: PPO's
+#: clipped steps are meant to stay at a few hundredths (issue 18: the
+#: squashed Gaussian stops driving after updates of KL 25-108).
+FAR_UPDATE_KL = 1.0
+
+
 def progress_columns(terms: tuple[str, ...]) -> list[str]:
     """progress.csv's columns for a reward with these named terms."""
-    return PROGRESS_BASE + [f"reward_{t}" for t in terms + EXTRA]
+    return PROGRESS_BASE + [f"reward_{t}" for t in terms + EXTRA] + UPDATE_COLUMNS
 
 
 
@@ -84,6 +97,8 @@ class CoralCallback(BaseCallback):
         self.episodes = 0
         self.term_sums = {t: 0.0 for t in tuple(reward.terms) + EXTRA}
         self.term_steps = 0
+        #: The last stage in which training warned of a far update.
+        self.far_update_stage = -1
         self.t0 = time.perf_counter()
         self.last_print = 0.0
         self.start_step = 0
@@ -231,6 +246,17 @@ class CoralCallback(BaseCallback):
         self.logger.record("coral/stage", self.stage)
         self.logger.record("coral/success_rate", succ)
         self.logger.record("coral/collision_rate", coll)
+        # SB3 records an update's train/ values and dumps them after the next
+        # rollout: here they are the last update's.
+        logged = self.logger.name_to_value
+        update = {c: float(logged[f"train/{c}"]) for c in UPDATE_COLUMNS if f"train/{c}" in logged}
+        kl = update.get("approx_kl", 0.0)
+        if kl > FAR_UPDATE_KL and self.far_update_stage != self.stage:
+            self.far_update_stage = self.stage
+            self.say(f"step {step:,} (stage {self.stage}): the last PPO update moved the policy far (approximate "
+                     f"KL {kl:.3g}, clip fraction {update.get('clip_fraction', float('nan')):.2f}); a learner "
+                     "this unstable can stop driving for good (ppo.target_kl limits it); progress.csv logs "
+                     "every update's")
         ep_buf = list(self.model.ep_info_buffer or [])
         elapsed = time.perf_counter() - self.t0
         row = {
@@ -240,6 +266,7 @@ class CoralCallback(BaseCallback):
             "success_rate": succ, "collision_rate": coll, "route_completion": comp,
             "fps": (step - self.start_step) / max(elapsed, 1e-9), "elapsed_s": elapsed,
             **{f"reward_{t}": v for t, v in means.items()},
+            **update,
         }
         append_progress(self.run.out / "progress.csv", row, self.columns)
         self.term_sums = {t: 0.0 for t in self.term_sums}
@@ -275,10 +302,14 @@ def stage_eval_episodes(cfg: Config, total_steps: int) -> int:
 
 
 def append_progress(path: Path, row: dict[str, Any], columns: list[str]) -> None:
-    """Adds a row to progress.csv (rewritten atomically)."""
+    """Adds a row to progress.csv (rewritten atomically). A file begun with
+    other columns (a run resumed by a newer version) keeps its own: the row
+    fills those it has, and a value without a column is dropped."""
     text = path.read_text() if path.exists() else ""
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=columns)
+    if text:
+        columns = next(csv.reader([text.splitlines()[0]]))
+    w = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore", restval="")
     if not text:
         w.writeheader()
     w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})

@@ -7,7 +7,7 @@ A run directory holds::
     config.toml              the configuration file used (as written: a tuned
                              variant names its ``base``)
     config.json              the configuration as read: base merged, --set applied
-    progress.csv             one row per PPO update (learning curves)
+    progress.csv             one row per PPO update (learning curves, the update's KL)
     stage_evals/stage{k}_{mid|end}.jsonl   during-training stage evaluations
     checkpoints/step_{N}/    model.zip, vecnormalize.pkl, state.json
     final/                   the same at the end of the budget
