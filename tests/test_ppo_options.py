@@ -103,6 +103,29 @@ def test_squashed_gaussian_recovers_its_samples_however_far_out_the_mean() -> No
     np.testing.assert_allclose(d.distribution.mean.numpy(), [[0.5, -1.0]], rtol=0.01)
 
 
+def test_squash_bound_bounds_mean_and_samples_and_travels_with_the_model(tmp_path: Path) -> None:
+    obs_space = gym.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+    box = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+    torch.manual_seed(0)
+    d = CoralPolicy(obs_space, box, lambda _: 1e-4, action_dist="squashed_gaussian", squash_bound=3.0).action_dist
+    d.proba_distribution(torch.tensor([[50.0, -50.0]] * 256), torch.tensor([0.5, 0.5]))
+    np.testing.assert_allclose(d.distribution.mean.numpy(), [[3.0, -3.0]] * 256, atol=1e-4)
+    a = d.sample()
+    assert float(d.gaussian_actions.abs().max()) <= 3.0 and float(a.abs().max()) <= math.tanh(3.0) + 1e-6
+    # where the default bound (6) leaves tanh a slope of 2.5e-5, 3 leaves 1e-2
+    assert 1.0 - math.tanh(3.0) ** 2 > 300 * (1.0 - math.tanh(6.0) ** 2)
+
+    run = tmp_path / "run"
+    cfg = load_config(overrides={**TINY, "ppo.action_dist": "squashed_gaussian", "ppo.squash_bound": 3.0})
+    train(RunSpec(config=cfg, map="compact", out=run, seed=0, total_steps=512, progress=False))
+    p = load_policy(run)
+    assert p.model.policy.action_dist.bound == 3.0 and p.model.policy.squash_bound == 3.0
+    assert load_config().ppo.squash_bound == 6.0, "the squashed arms before the key ran at 6"
+    for bad in (0.0, 9.0, math.inf):
+        with pytest.raises(ConfigError, match=f"ppo.squash_bound = {bad}: must be in \\(0, 8\\]"):
+            load_config(overrides={"ppo.squash_bound": bad})
+
+
 @pytest.mark.parametrize("dist", ["squashed_gaussian", "beta"])
 @pytest.mark.parametrize("space", ACTION_SPACE_NAMES)
 def test_policy_samples_and_deterministic_actions_are_in_the_box(dist: str, space: str) -> None:

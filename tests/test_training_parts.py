@@ -326,6 +326,7 @@ TUNED = [
     ("coral-squashed.toml", "coral-accel.toml", "ppo.action_dist"),
     ("coral-squashed-kl.toml", "coral-squashed.toml", "ppo.target_kl"),
     ("coral-kl.toml", "coral.toml", "ppo.target_kl"),
+    ("coral-squashed-kl3.toml", "coral-squashed-kl.toml", "ppo.squash_bound"),
     ("coral-clipinf.toml", "coral.toml", "ppo.clip_reward"),
     ("coral-1env.toml", "coral.toml", "train.n_envs"),
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),

@@ -73,6 +73,10 @@ class Ppo:
     #: 0: off, the paper) and the seconds before a bad episode end it covers.
     exploration_prior: float = 0.0
     exploration_prior_s: float = 5.0
+    #: The squashed Gaussian's bound on its mean and samples before the tanh
+    #: (:class:`coral.systems.distributions.BoundedSquashedGaussian`; 6,
+    #: its bound before the key); only ``squashed_gaussian`` reads it.
+    squash_bound: float = 6.0
     #: SB3's ``target_kl``: an update's epochs stop once the approximate KL
     #: divergence from the rollout's policy passes 1.5 x this (``inf``: no
     #: limit, SB3's default and the paper's).
@@ -409,6 +413,9 @@ def _validate(c: Config, src: str) -> None:
         raise bad("ppo.exploration_prior_s", c.ppo.exploration_prior_s, "must be > 0 (seconds)")
     if not c.ppo.clip_reward > 0:
         raise bad("ppo.clip_reward", c.ppo.clip_reward, "must be > 0 (inf: no clip)")
+    if not (math.isfinite(c.ppo.squash_bound) and 0 < c.ppo.squash_bound <= 8.0):
+        raise bad("ppo.squash_bound", c.ppo.squash_bound, "must be in (0, 8]: float32's atanh recovers a "
+                  "squashed sample only up to about 9")
     if not c.ppo.target_kl > 0:
         raise bad("ppo.target_kl", c.ppo.target_kl, "must be > 0 (inf: no limit)")
     if c.ppo.action_dist not in ACTION_DISTS:

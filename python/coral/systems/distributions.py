@@ -96,9 +96,14 @@ class BetaDistribution(Distribution):
         return actions, self.log_prob(actions)
 
 
+#: The squashed Gaussian's default bound before the tanh (``ppo.squash_bound``).
+PRE_TANH_BOUND = 6.0
+
+
 class BoundedSquashedGaussian(SquashedDiagGaussianDistribution):
     """SB3's tanh-squashed Gaussian with its mean and its samples inside
-    ``[-PRE_TANH_BOUND, PRE_TANH_BOUND]`` before the tanh.
+    ``[-bound, bound]`` before the tanh (``ppo.squash_bound``, default
+    :data:`PRE_TANH_BOUND`).
 
     Why: PPO stores the squashed action and recovers the Gaussian sample
     with atanh, which float32 can do only while tanh stays below 1 (up to
@@ -113,22 +118,26 @@ class BoundedSquashedGaussian(SquashedDiagGaussianDistribution):
     Here the mean is ``B tanh(m / B)`` and samples are clamped to ``±B``:
     atanh recovers every stored sample (to ~1e-3 at the bound), so rollout
     and update compute the same log-probability of the same sample. At B = 6
-    the squashed box reaches 1 - 1.2e-5 of its edges."""
+    the squashed box reaches 1 - 1.2e-5 of its edges, where tanh's slope is
+    2.5e-5: a mean that gets there stays (issue 18: at 2M steps seeds
+    drifts that way); at B = 3 the box reaches 1 - 5e-3 and the slope is
+    1e-2."""
 
-    PRE_TANH_BOUND = 6.0
+    def __init__(self, action_dim: int, bound: float = PRE_TANH_BOUND) -> None:
+        super().__init__(action_dim)
+        self.bound = bound
 
-    @classmethod
-    def bounded_mean(cls, mean_actions: torch.Tensor) -> torch.Tensor:
-        b = cls.PRE_TANH_BOUND
-        return b * torch.tanh(mean_actions / b)
+    @staticmethod
+    def bounded_mean(mean_actions: torch.Tensor, bound: float) -> torch.Tensor:
+        return bound * torch.tanh(mean_actions / bound)
 
     def proba_distribution(self, mean_actions: torch.Tensor,  # type: ignore[override]
                            log_std: torch.Tensor) -> BoundedSquashedGaussian:
-        super().proba_distribution(self.bounded_mean(mean_actions), log_std)
+        super().proba_distribution(self.bounded_mean(mean_actions, self.bound), log_std)
         return self
 
     def sample(self) -> torch.Tensor:
-        b = self.PRE_TANH_BOUND
+        b = self.bound
         self.gaussian_actions = self.distribution.rsample().clamp(-b, b)
         return torch.tanh(self.gaussian_actions)
 
@@ -137,12 +146,14 @@ class CoralPolicy(ActorCriticPolicy):
     """SB3's actor-critic with a bounded action distribution
     (``action_dist``: ``squashed_gaussian`` or ``beta``)."""
 
-    def __init__(self, *args: Any, action_dist: str = "squashed_gaussian", **kwargs: Any) -> None:
+    def __init__(self, *args: Any, action_dist: str = "squashed_gaussian", squash_bound: float = PRE_TANH_BOUND,
+                 **kwargs: Any) -> None:
         if action_dist not in ACTION_DISTS[1:]:
             raise ValueError(f"CoralPolicy: action_dist {action_dist!r}: one of {', '.join(ACTION_DISTS[1:])} "
                              "(the gaussian is SB3's own MlpPolicy)")
         # Read by _build, which ActorCriticPolicy.__init__ calls.
         self.action_dist_name = action_dist
+        self.squash_bound = squash_bound
         super().__init__(*args, **kwargs)
         # SB3 refuses squash_output without gSDE; for these distributions it
         # means exactly what SB3 does with it: scale [-1, 1] to the box.
@@ -152,7 +163,7 @@ class CoralPolicy(ActorCriticPolicy):
         dim = get_action_dim(self.action_space)
         if self.action_dist_name == "squashed_gaussian":
             # A DiagGaussianDistribution subclass: SB3 builds its head.
-            self.action_dist = BoundedSquashedGaussian(dim)
+            self.action_dist = BoundedSquashedGaussian(dim, self.squash_bound)
             super()._build(lr_schedule)
             return
         # SB3's _build knows only its own distributions: let it build the
@@ -172,7 +183,8 @@ class CoralPolicy(ActorCriticPolicy):
         return super()._get_action_dist_from_latent(latent_pi)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
-        return {**super()._get_constructor_parameters(), "action_dist": self.action_dist_name}
+        return {**super()._get_constructor_parameters(), "action_dist": self.action_dist_name,
+                "squash_bound": self.squash_bound}
 
 
 def action_dist_name(policy: ActorCriticPolicy) -> str:
@@ -199,7 +211,7 @@ def deterministic_box_actions(policy: ActorCriticPolicy, latent_pi: torch.Tensor
     # The distributions' mode() without building them (no argument checks
     # in an exported graph).
     if name == "squashed_gaussian":
-        a = torch.tanh(BoundedSquashedGaussian.bounded_mean(out))
+        a = torch.tanh(BoundedSquashedGaussian.bounded_mean(out, getattr(policy, "squash_bound", PRE_TANH_BOUND)))
     else:
         a = BetaDistribution.mean_from_params(out)
     return low + 0.5 * (a + 1.0) * (high - low)

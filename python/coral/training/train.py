@@ -266,6 +266,8 @@ def train(run: RunSpec) -> Path:
             from coral.systems.distributions import CoralPolicy
 
             policy, dist_kwargs = CoralPolicy, {"action_dist": p.action_dist}
+            if p.action_dist == "squashed_gaussian":
+                dist_kwargs["squash_bound"] = p.squash_bound
         model = PPO(
             policy, env, learning_rate=p.learning_rate, n_steps=p.n_steps // n_envs, batch_size=p.batch_size,
             n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
