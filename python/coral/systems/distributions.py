@@ -120,7 +120,7 @@ class BoundedSquashedGaussian(SquashedDiagGaussianDistribution):
     and update compute the same log-probability of the same sample. At B = 6
     the squashed box reaches 1 - 1.2e-5 of its edges, where tanh's slope is
     2.5e-5: a mean that gets there stays (issue 18: at 2M steps seeds
-    drifts that way); at B = 3 the box reaches 1 - 5e-3 and the slope is
+    drift that way); at B = 3 the box reaches 1 - 5e-3 and the slope is
     1e-2."""
 
     def __init__(self, action_dim: int, bound: float = PRE_TANH_BOUND) -> None:
