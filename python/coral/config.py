@@ -518,6 +518,8 @@ STAGE_TRAFFIC_KEYS = ("vehicles_per_km", "parked_per_km", "stalled_probability",
 SCALED_TRAFFIC_KEYS = ("vehicles_per_km", "parked_per_km", "stalled_probability", "pedestrians_per_km")
 #: ``ppo.action_dist`` (:mod:`coral.systems.distributions`).
 ACTION_DISTS = ("gaussian", "squashed_gaussian", "beta")
+#: ``ppo.squash_bound``'s default: the squashed Gaussian's bound before the key.
+SQUASH_BOUND = Ppo.squash_bound
 #: ``ppo.action_space`` (:mod:`coral.envs.actions`).
 ACTION_SPACE_NAMES = ("steer_throttle_brake", "steer_accel")
 

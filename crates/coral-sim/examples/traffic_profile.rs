@@ -36,11 +36,10 @@ fn count_arg(k: usize, name: &str, default: usize) -> Result<usize, String> {
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let steps = count_arg(1, "steps", 200)?;
     let threads = count_arg(2, "threads", 1)?;
-    // Fewer envs than the bench's 64 show what the cache costs: the
+    // Fewer envs than the bench's 64 show what the batch's size costs: the
     // instructions per env step stay the same, the time does not.
     let n_envs = count_arg(3, "envs", 64)?;
     let world = Arc::new(World::town(coral_sim::town::DEFAULT_PRESET, 0)?);
-    // Already driven 100 steps by the autopilot.
     let (mut batch, mut actions) = common::batch(&world, common::pedestrian_cfg(&world), n_envs, threads);
     let mut stepping = std::time::Duration::ZERO;
     for _ in 0..steps {
@@ -51,6 +50,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let hash = batch.obs().iter().fold(0u64, |h, x| h.wrapping_mul(31).wrapping_add(x.to_bits() as u64));
     let mean_us = 1e6 * stepping.as_secs_f64() / steps.max(1) as f64;
-    println!("{steps} batch steps after 100: {mean_us:.1} us each; observation hash {hash:016x}");
+    println!("{steps} batch steps after {}: {mean_us:.1} us each; observation hash {hash:016x}", common::WARM_UP_STEPS);
     Ok(())
 }

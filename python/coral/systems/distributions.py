@@ -35,7 +35,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.preprocessing import get_action_dim
 from torch import nn
 
-from coral.config import ACTION_DISTS
+from coral.config import ACTION_DISTS, SQUASH_BOUND
 
 _LOG2 = math.log(2.0)
 
@@ -96,14 +96,10 @@ class BetaDistribution(Distribution):
         return actions, self.log_prob(actions)
 
 
-#: The squashed Gaussian's default bound before the tanh (``ppo.squash_bound``).
-PRE_TANH_BOUND = 6.0
-
-
 class BoundedSquashedGaussian(SquashedDiagGaussianDistribution):
     """SB3's tanh-squashed Gaussian with its mean and its samples inside
     ``[-bound, bound]`` before the tanh (``ppo.squash_bound``, default
-    :data:`PRE_TANH_BOUND`).
+    :data:`coral.config.SQUASH_BOUND`).
 
     Why: PPO stores the squashed action and recovers the Gaussian sample
     with atanh, which float32 can do only while tanh stays below 1 (up to
@@ -123,7 +119,7 @@ class BoundedSquashedGaussian(SquashedDiagGaussianDistribution):
     drift that way); at B = 3 the box reaches 1 - 5e-3 and the slope is
     1e-2."""
 
-    def __init__(self, action_dim: int, bound: float = PRE_TANH_BOUND) -> None:
+    def __init__(self, action_dim: int, bound: float = SQUASH_BOUND) -> None:
         super().__init__(action_dim)
         self.bound = bound
 
@@ -146,7 +142,7 @@ class CoralPolicy(ActorCriticPolicy):
     """SB3's actor-critic with a bounded action distribution
     (``action_dist``: ``squashed_gaussian`` or ``beta``)."""
 
-    def __init__(self, *args: Any, action_dist: str = "squashed_gaussian", squash_bound: float = PRE_TANH_BOUND,
+    def __init__(self, *args: Any, action_dist: str = "squashed_gaussian", squash_bound: float = SQUASH_BOUND,
                  **kwargs: Any) -> None:
         if action_dist not in ACTION_DISTS[1:]:
             raise ValueError(f"CoralPolicy: action_dist {action_dist!r}: one of {', '.join(ACTION_DISTS[1:])} "
@@ -211,7 +207,7 @@ def deterministic_box_actions(policy: ActorCriticPolicy, latent_pi: torch.Tensor
     # The distributions' mode() without building them (no argument checks
     # in an exported graph).
     if name == "squashed_gaussian":
-        a = torch.tanh(BoundedSquashedGaussian.bounded_mean(out, getattr(policy, "squash_bound", PRE_TANH_BOUND)))
+        a = torch.tanh(BoundedSquashedGaussian.bounded_mean(out, getattr(policy, "squash_bound", SQUASH_BOUND)))
     else:
         a = BetaDistribution.mean_from_params(out)
     return low + 0.5 * (a + 1.0) * (high - low)

@@ -12,14 +12,17 @@ use coral_sim::batch::{BatchEnv, EpisodeSource};
 use coral_sim::config::EnvConfig;
 use coral_sim::world::World;
 
-/// A batch of `n` envs driven 100 steps by the autopilot, so that timing
+/// Autopilot steps a batch is driven before timing starts.
+pub const WARM_UP_STEPS: usize = 100;
+
+/// A batch of `n` envs driven [`WARM_UP_STEPS`] steps by the autopilot, so that timing
 /// starts in the middle of episodes; with its action buffer.
 pub fn batch(world: &Arc<World>, cfg: EnvConfig, n: usize, threads: usize) -> (BatchEnv, Vec<f32>) {
     let mut b = BatchEnv::new(world.clone(), cfg, n, threads, EpisodeSource::Sampled { base_seed: 7 })
         .expect("batch builds");
     b.reset(None).expect("reset");
     let mut acts = vec![0.0f32; 3 * n];
-    for _ in 0..100 {
+    for _ in 0..WARM_UP_STEPS {
         b.autopilot_actions(&AutopilotParams::default(), &mut acts).unwrap();
         b.step(&acts).unwrap();
     }
