@@ -327,6 +327,8 @@ TUNED = [
     ("coral-squashed-kl.toml", "coral-squashed.toml", "ppo.target_kl"),
     ("coral-kl.toml", "coral.toml", "ppo.target_kl"),
     ("coral-squashed-kl3.toml", "coral-squashed-kl.toml", "ppo.squash_bound"),
+    ("coral-squashed-kl-redlight.toml", "coral-squashed-kl.toml", "train.red_light_end"),
+    ("coral-squashed-kl-redlight-prior.toml", "coral-squashed-kl-redlight.toml", "ppo.exploration_prior"),
     ("coral-clipinf.toml", "coral.toml", "ppo.clip_reward"),
     ("coral-1env.toml", "coral.toml", "train.n_envs"),
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),
