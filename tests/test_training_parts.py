@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -332,7 +333,7 @@ TUNED = [
     ("coral-clipinf.toml", "coral.toml", "ppo.clip_reward"),
     ("coral-1env.toml", "coral.toml", "train.n_envs"),
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),
-    ("coral-gamma.toml", "coral-recommended.toml", "ppo.gamma"),
+    ("coral-gamma.toml", "coral-beta-traffic.toml", "ppo.gamma"),
     ("coral-traffic-follow.toml", "coral-traffic.toml", "reward.safety.follow_decel_mps2"),
 ]
 
@@ -348,8 +349,9 @@ def test_each_tuned_config_differs_from_its_base_config_in_its_one_key(name: str
 
 #: Configs that train in traffic (the ``[traffic]`` table and its ramp over
 #: the stages) and are otherwise their base: the paper's in the traffic
-#: benchmark, and the recommended one (the Beta policy, trained in traffic).
-WORLDS = [("coral-traffic.toml", "coral.toml"), ("coral-recommended.toml", "coral-beta.toml")]
+#: benchmark, and the Beta policy trained in it (the recommended config until
+#: 2026-12-21).
+WORLDS = [("coral-traffic.toml", "coral.toml"), ("coral-beta-traffic.toml", "coral-beta.toml")]
 
 
 @pytest.mark.parametrize("name, base", WORLDS)
@@ -364,11 +366,31 @@ def test_a_traffic_config_changes_only_the_traffic(name: str, base: str) -> None
     assert load_config(DEFAULT_CONFIG.parent / name).traffic == TRAFFIC_CHECK, "the benchmark's densities"
 
 
+_TOWN05 = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "carla" / "Town05.xodr"
+
+
+@pytest.mark.skipif(not _TOWN05.is_file(), reason=f"the CARLA maps are not at {_TOWN05.parent} (learning.toml trains on Town05)")
+def test_the_recommended_config_is_the_learning_study_arm_that_measured_it() -> None:
+    """coral-recommended.toml combines several keys; its numbers are the
+    learning study's stop-kl-long arm (a config plus a study `set`), so the
+    two must not drift apart."""
+    from coral.config import DEFAULT_CONFIG, as_dict
+    from coral.studies.spec import load_study
+
+    arm = load_study(DEFAULT_CONFIG.parent / "studies" / "learning.toml").arm("stop-kl-long")
+    measured = _flat(as_dict(load_config(arm.config, arm.set)))
+    recommended = _flat(as_dict(load_config(DEFAULT_CONFIG.parent / "coral-recommended.toml")))
+    assert measured.keys() == recommended.keys()
+    assert [k for k in measured if measured[k] != recommended[k] and k != "source"] == []
+    paper = _flat(as_dict(CFG))
+    assert recommended["ppo.action_dist"] == "squashed_gaussian" and paper["ppo.action_dist"] == "gaussian"
+
+
 def test_every_tuned_config_is_tested_against_its_base() -> None:
     from coral.config import DEFAULT_CONFIG
 
     assert {p.name for p in DEFAULT_CONFIG.parent.glob("coral-*.toml")} == {name for name, _, _ in TUNED} | {
-        name for name, _ in WORLDS}
+        name for name, _ in WORLDS} | {"coral-recommended.toml"}
     for name, base in [(n, b) for n, b, _ in TUNED] + WORLDS:
         assert f'base = "{base}"' in (DEFAULT_CONFIG.parent / name).read_text(), name
 
