@@ -132,6 +132,38 @@ def test_coral_speed_governor_is_off_in_the_paper_config_and_caps_the_vehicle_wh
         load_config(overrides={"train.speed_governor_mps": float("nan")})
 
 
+def test_stuck_end_is_off_in_the_paper_config_and_ends_stage_0_and_1_episodes_when_on() -> None:
+    from coral.sim.quantities import REASONS
+    from coral.training.curriculum import Curriculum
+
+    assert CFG.train.stuck_end_steps == 0
+    paper = Curriculum.from_config(CFG)
+    assert [p["tolerances"].get("stuck_steps") for p in paper.stage_params] == [None, None, 260, 190, 130]
+    tuned = load_config(ROOT / "configs" / "coral-stuckend.toml")
+    cur = Curriculum.from_config(tuned)
+    # Only the stages without a stuck criterion of their own get one.
+    assert [p["tolerances"].get("stuck_steps") for p in cur.stage_params] == [260, 260, 260, 190, 130]
+    assert [{**p, "tolerances": {k: v for k, v in p["tolerances"].items() if k != "stuck_steps"}}
+            for p in cur.stage_params[:2]] == [
+        {**p, "tolerances": {k: v for k, v in p["tolerances"].items() if k != "stuck_steps"}}
+        for p in tuned.stage[:2]], "nothing else changes"
+    # In the simulator: a Stage-0 car that never moves ends as stuck on the
+    # 260th step with the tuned table; with the paper's it runs to the limit.
+    town = World.town("grid", 0)
+    ends = {}
+    for name, c in (("tuned", cur), ("paper", paper)):
+        env = {**env_config(tuned, c.stage_params[0]), "max_steps": 400}
+        sim = BatchEnv(town, 1, json.dumps(env), seed=3, threads=1)
+        for k in range(1, 500):
+            sim.step(np.array([[0.0, 0.0, 1.0]], dtype=np.float32))
+            if sim.done()[0]:
+                ends[name] = (k, REASONS[int(sim.reasons()[0])])
+                break
+    assert ends == {"tuned": (260, "stuck"), "paper": (400, "timeout")}
+    with pytest.raises(ConfigError, match="train.stuck_end_steps"):
+        load_config(overrides={"train.stuck_end_steps": -1})
+
+
 def test_curla_env_ends_an_episode_after_five_seconds_at_a_standstill(world: World) -> None:
     from coral.sim.quantities import REASONS
 

@@ -205,6 +205,10 @@ class Train:
     #: CORAL observes a sixth rule value, the route distance to the next
     #: light's stop line (false = the paper's five).
     stop_line_observation: bool = False
+    #: Training episodes end as stuck after this many steps below the stuck
+    #: speed in the stages whose tolerance table has no stuck criterion
+    #: (Stages 0-1 of the paper's); 0 = the paper's table.
+    stuck_end_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -397,6 +401,8 @@ def _validate(c: Config, src: str) -> None:
         raise bad("train.stage_eval_episodes", t.stage_eval_episodes, "must be >= 0 (0 = no stage evaluations)")
     if t.stage_eval_min_steps < 0:
         raise bad("train.stage_eval_min_steps", t.stage_eval_min_steps, "must be >= 0 (0 = evaluate at any budget)")
+    if t.stuck_end_steps < 0:
+        raise bad("train.stuck_end_steps", t.stuck_end_steps, "must be >= 0 (0 = the paper's tolerance table)")
     if t.lidar_bins < 0:
         raise bad("train.lidar_bins", t.lidar_bins, "must be >= 0")
     if not (math.isfinite(t.overspeed_end_mps) and t.overspeed_end_mps >= 0):

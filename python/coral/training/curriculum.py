@@ -37,7 +37,8 @@ class Curriculum:
     def from_config(cls, cfg: Config, total_steps: int | None = None, *, red_light_end: bool = False) -> Curriculum:
         """``red_light_end``: the stage tables whose rule-compliance weight
         is positive also end a training episode on the first red light run
-        (the simulator's ``tolerances.red_lights``)."""
+        (the simulator's ``tolerances.red_lights``). ``train.stuck_end_steps``
+        gives the stages without a stuck tolerance one."""
         total = total_steps if total_steps is not None else cfg.train.total_steps
         c = cfg.curriculum
         starts = tuple(round(s * total / c.budget_steps) for s in c.stage_starts)
@@ -45,6 +46,10 @@ class Curriculum:
             raise ConfigError(f"a budget of {total} steps is too small for {N_STAGES} distinct stages")
         stage2 = (starts[3] - starts[2]) if N_STAGES > 3 else 0
         stages = tuple(scaled_traffic(p, cfg.traffic, f) for p, f in zip(cfg.stage, c.traffic_scale))
+        if cfg.train.stuck_end_steps > 0:
+            n = cfg.train.stuck_end_steps
+            stages = tuple(p if p.get("tolerances", {}).get("stuck_steps") is not None
+                           else {**p, "tolerances": {**p.get("tolerances", {}), "stuck_steps": n}} for p in stages)
         if red_light_end:
             stages = tuple({**p, "tolerances": {**p.get("tolerances", {}), "red_lights": 1}} if cfg.reward.weights[k][4] > 0
                            else p for k, p in enumerate(stages))
