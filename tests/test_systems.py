@@ -164,6 +164,34 @@ def test_stuck_end_is_off_in_the_paper_config_and_ends_stage_0_and_1_episodes_wh
         load_config(overrides={"train.stuck_end_steps": -1})
 
 
+def test_turn_fraction_is_off_in_the_paper_config_and_makes_training_routes_turn_when_on() -> None:
+    from coral.evaluation.route_kinds import route_kind
+    from coral.training.curriculum import Curriculum
+
+    assert CFG.curriculum.turn_fraction == [0.0] * 5
+    paper = Curriculum.from_config(CFG)
+    assert all("turn_fraction" not in p for p in paper.stage_params), "the paper's stage tables are what they were"
+    tuned = load_config(ROOT / "configs" / "coral-turns.toml")
+    cur = Curriculum.from_config(tuned)
+    assert [p.get("turn_fraction", 0.0) for p in cur.stage_params] == [0.0, 0.0, 0.5, 0.5, 0.5]
+    town = World.town("grid", 0)
+    kinds = {}
+    for name, c in (("paper", paper), ("all", Curriculum.from_config(
+            load_config(overrides={"curriculum.turn_fraction": [0.0, 0.0, 1.0, 1.0, 1.0]})))):
+        sim = BatchEnv(town, 16, json.dumps(env_config(CFG, c.stage_params[2])), seed=11, threads=1)
+        kinds[name] = [route_kind(sim.episode(i)) for i in range(16)]
+        # set_stage passes it on too: Stage-3 episodes after the next resets.
+        sim.set_stage(json.dumps(c.stage_params[3]))
+        sim.reset(seed=12)
+        kinds[name] += [route_kind(sim.episode(i)) for i in range(16)]
+    assert "straight" not in kinds["all"], kinds["all"]
+    assert "straight" in kinds["paper"], kinds["paper"]
+    with pytest.raises(ConfigError, match="curriculum.turn_fraction"):
+        load_config(overrides={"curriculum.turn_fraction": [0.0, 0.0, 1.5, 0.0, 0.0]})
+    with pytest.raises(ConfigError, match="curriculum.turn_fraction"):
+        load_config(overrides={"curriculum.turn_fraction": [0.5]})
+
+
 def test_curla_env_ends_an_episode_after_five_seconds_at_a_standstill(world: World) -> None:
     from coral.sim.quantities import REASONS
 

@@ -334,6 +334,7 @@ TUNED = [
     ("coral-1env.toml", "coral.toml", "train.n_envs"),
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),
     ("coral-stuckend.toml", "coral-recommended.toml", "train.stuck_end_steps"),
+    ("coral-turns.toml", "coral-recommended.toml", "curriculum.turn_fraction"),
     ("coral-gamma.toml", "coral-beta-traffic.toml", "ppo.gamma"),
     ("coral-traffic-follow.toml", "coral-traffic.toml", "reward.safety.follow_decel_mps2"),
 ]

@@ -42,6 +42,10 @@ class Curriculum:
     #: its episodes get (a stage's own density keys win). All 1: every stage
     #: the table's traffic.
     traffic_scale: list[float] = field(default_factory=lambda: [1.0] * N_STAGES)
+    #: Per stage, the fraction of training episodes whose route must take a
+    #: turn (the simulator's ``stage.turn_fraction``). All 0: the map's own
+    #: mix (the paper). Stage evaluations and ``coral eval`` keep the map's mix.
+    turn_fraction: list[float] = field(default_factory=lambda: [0.0] * N_STAGES)
 
 
 @dataclass(frozen=True)
@@ -365,6 +369,9 @@ def _validate(c: Config, src: str) -> None:
     ts = c.curriculum.traffic_scale
     if len(ts) != N_STAGES or not all(0.0 <= v <= 1.0 for v in ts):
         raise bad("curriculum.traffic_scale", ts, f"need {N_STAGES} fractions in [0, 1], one per stage")
+    tf = c.curriculum.turn_fraction
+    if len(tf) != N_STAGES or not all(isinstance(f, (int, float)) and 0.0 <= f <= 1.0 for f in tf):
+        raise bad("curriculum.turn_fraction", tf, f"need {N_STAGES} fractions in [0, 1], one per stage")
     if len(c.stage) != N_STAGES:
         raise bad("stage", f"{len(c.stage)} tables", f"need {N_STAGES} [[stage]] tables")
     w = c.reward.weights

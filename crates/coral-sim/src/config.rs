@@ -91,6 +91,15 @@ pub struct StageParams {
     pub pedestrians_per_km: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub jaywalk_per_min: Option<f64>,
+    /// Fraction of this stage's episodes whose route must take a turn (see
+    /// [`crate::episode::EpisodeSampler::sample_turning`]); 0, the default,
+    /// keeps the map's own mix of routes (mostly straight on CARLA's Town05).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub turn_fraction: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl Default for StageParams {
@@ -113,6 +122,7 @@ impl Default for StageParams {
             stalled_probability: None,
             pedestrians_per_km: None,
             jaywalk_per_min: None,
+            turn_fraction: 0.0,
         }
     }
 }
@@ -125,6 +135,9 @@ impl StageParams {
             }
             Ok(())
         };
+        if !(0.0..=1.0).contains(&self.turn_fraction) {
+            return Err(SimError::config("stage.turn_fraction", self.turn_fraction, "must be in [0, 1]"));
+        }
         d("stage.d_min_m", self.d_min_m)?;
         d("stage.d_max_m", self.d_max_m)?;
         if self.d_max_m <= 0.0 || self.d_min_m > self.d_max_m {

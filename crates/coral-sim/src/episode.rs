@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SimError};
 use crate::map::{LaneId, LaneType, Map};
-use crate::route::{Route, RoutePlanner, DEFAULT_SPACING_M, MAX_SPACING_M, MIN_SPACING_M};
+use crate::route::{RoadOption, Route, RoutePlanner, DEFAULT_SPACING_M, MAX_SPACING_M, MIN_SPACING_M};
 
 /// A position and heading in the map plane.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -247,6 +247,7 @@ struct Failures {
     too_short: u32,
     too_long: u32,
     no_route: u32,
+    no_turn: u32,
 }
 
 impl std::fmt::Display for Failures {
@@ -254,8 +255,8 @@ impl std::fmt::Display for Failures {
         write!(
             f,
             "{} walks ran out of unvisited lanes, {} goals fell in junctions, {} routes were too short, \
-             {} too long, {} failed to plan",
-            self.dead_end, self.goal_in_junction, self.too_short, self.too_long, self.no_route
+             {} too long, {} failed to plan, {} took no turn where one was asked for",
+            self.dead_end, self.goal_in_junction, self.too_short, self.too_long, self.no_route, self.no_turn
         )
     }
 }
@@ -343,6 +344,18 @@ impl<'m> EpisodeSampler<'m> {
     /// `d_min_m > d_max_m` or `d_max_m == 0`; [`SimError::Episode`] when no
     /// episode was found within `max_attempts`.
     pub fn sample(&self, seed: u64, d_min_m: f64, d_max_m: f64) -> Result<EpisodeSpec> {
+        self.sample_turning(seed, d_min_m, d_max_m, 0.0)
+    }
+
+    /// As [`EpisodeSampler::sample`], where with probability `turn_fraction`
+    /// (in [0, 1]) the route must take at least one turn, a junction
+    /// connector driven left or right: the episode draws whether it must,
+    /// then rejects routes without one. At 0 nothing is drawn, so the
+    /// episode is `sample`'s.
+    pub fn sample_turning(&self, seed: u64, d_min_m: f64, d_max_m: f64, turn_fraction: f64) -> Result<EpisodeSpec> {
+        if !(0.0..=1.0).contains(&turn_fraction) {
+            return Err(SimError::config("turn_fraction", turn_fraction, "must be in [0, 1]"));
+        }
         if !(d_min_m.is_finite() && d_min_m >= 0.0) {
             return Err(SimError::config("d_min_m", d_min_m, "must be finite and >= 0"));
         }
@@ -363,6 +376,8 @@ impl<'m> EpisodeSampler<'m> {
                 if x < cycle { x } else { 0.0 }
             })
             .collect();
+        // Drawn only when asked for, so that without it the stream is unchanged.
+        let need_turn = turn_fraction > 0.0 && uniform(&mut rng) < turn_fraction;
         let total = *self.cum_weight.last().unwrap_or(&0.0);
         let mut fails = Failures::default();
         for _ in 0..self.config.max_attempts {
@@ -393,6 +408,10 @@ impl<'m> EpisodeSampler<'m> {
             }
             if len > d_max_m {
                 fails.too_long += 1;
+                continue;
+            }
+            if need_turn && !route.waypoints.iter().any(|w| matches!(w.option, RoadOption::Left | RoadOption::Right)) {
+                fails.no_turn += 1;
                 continue;
             }
             let pose = |lane: LaneId, s: f64| {
@@ -535,6 +554,36 @@ mod tests {
                 check_spec(&m, &spec, &cfg);
             }
         }
+    }
+
+    #[test]
+    fn turn_fraction_asks_that_many_routes_to_turn_and_zero_changes_nothing() {
+        let m = grid_map();
+        let turns = |spec: &EpisodeSpec| spec.route.waypoints.iter().any(|w| matches!(w.option, RoadOption::Left | RoadOption::Right));
+        let cfg = SamplerConfig::default();
+        let s = EpisodeSampler::new(&m, cfg).unwrap();
+        for (d_min, d_max) in CURRICULUM {
+            let (mut n_base, mut n_half) = (0, 0);
+            for seed in 0..60 {
+                let b = s.sample(seed, d_min, d_max).unwrap();
+                assert_eq!(s.sample_turning(seed, d_min, d_max, 0.0).unwrap(), b, "0 draws nothing: the stream is sample's");
+                n_base += turns(&b) as usize;
+                n_half += turns(&s.sample_turning(seed, d_min, d_max, 0.5).unwrap()) as usize;
+                let a = s.sample_turning(seed, d_min, d_max, 1.0).unwrap_or_else(|e| panic!("{d_min}-{d_max} seed {seed}: {e}"));
+                check_spec(&m, &a, &cfg);
+                assert!(turns(&a), "{d_min}-{d_max} seed {seed}: no turn");
+            }
+            // Half the episodes must turn (about 30 of 60: 20 is 2.6 standard
+            // deviations below), the rest turn as often as before.
+            assert!(n_half >= 20 && n_half > n_base, "{d_min}-{d_max}: {n_half} of 60 turn, {n_base} by default");
+        }
+        let e = s.sample_turning(1, 40.0, 70.0, 1.5).unwrap_err().to_string();
+        assert!(e.contains("turn_fraction") && e.contains("1.5"), "{e}");
+        // A map without junctions has no turning route to give.
+        let m = Map::build(test_maps::disconnected(30.0)).unwrap();
+        let s = EpisodeSampler::new(&m, SamplerConfig { max_attempts: 50, ..Default::default() }).unwrap();
+        let e = s.sample_turning(3, 5.0, 10.0, 1.0).unwrap_err().to_string();
+        assert!(e.contains("50 attempts") && e.contains("took no turn where one was asked for"), "{e}");
     }
 
     #[test]

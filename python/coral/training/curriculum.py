@@ -38,7 +38,8 @@ class Curriculum:
         """``red_light_end``: the stage tables whose rule-compliance weight
         is positive also end a training episode on the first red light run
         (the simulator's ``tolerances.red_lights``). ``train.stuck_end_steps``
-        gives the stages without a stuck tolerance one."""
+        gives the stages without a stuck tolerance one;
+        ``curriculum.turn_fraction`` each stage its share of turning routes."""
         total = total_steps if total_steps is not None else cfg.train.total_steps
         c = cfg.curriculum
         starts = tuple(round(s * total / c.budget_steps) for s in c.stage_starts)
@@ -46,6 +47,7 @@ class Curriculum:
             raise ConfigError(f"a budget of {total} steps is too small for {N_STAGES} distinct stages")
         stage2 = (starts[3] - starts[2]) if N_STAGES > 3 else 0
         stages = tuple(scaled_traffic(p, cfg.traffic, f) for p, f in zip(cfg.stage, c.traffic_scale))
+        stages = tuple({**p, "turn_fraction": float(f)} if f > 0 else p for p, f in zip(stages, c.turn_fraction))
         if cfg.train.stuck_end_steps > 0:
             n = cfg.train.stuck_end_steps
             stages = tuple(p if p.get("tolerances", {}).get("stuck_steps") is not None

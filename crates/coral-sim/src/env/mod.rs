@@ -301,7 +301,7 @@ impl Env {
     pub fn sample_episode(&self, seed: u64) -> Result<EpisodeSpec> {
         let w = &*self.world;
         let sampler = crate::episode::EpisodeSampler::with_planner(&w.map, w.planner(), self.cfg.sampler)?;
-        sampler.sample(seed, self.cfg.stage.d_min_m, self.cfg.stage.d_max_m)
+        sampler.sample_turning(seed, self.cfg.stage.d_min_m, self.cfg.stage.d_max_m, self.cfg.stage.turn_fraction)
     }
 
     /// Starts `episode` and writes the first observation into `obs`.
