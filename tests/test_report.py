@@ -162,6 +162,23 @@ def test_cross_town_groups_seeds_of_one_configuration(tmp_path: Path) -> None:
     assert rows[1]["success_pct"] == 50.0
 
 
+def test_seeds_trained_from_two_checkouts_are_one_configuration(tmp_path: Path) -> None:
+    # The same config file by two paths (two frozen worktrees) is one
+    # configuration; a file of the same name that holds other values is not.
+    a = dict(run_json(seed=0), config="/w/a/configs/coral-x.toml")
+    b = dict(run_json(seed=1), config="/w/b/configs/coral-x.toml")
+    srcs = []
+    for name, info, ppo in (("e0", a, 0.99), ("e1", b, 0.99), ("e2", dict(b, seed=2), 0.9)):
+        run = make_run(tmp_path / f"run-{name}", info)
+        (run / "config.json").write_text(json.dumps({"ppo": {"gamma": ppo}}))
+        ev = make_eval(tmp_path / name, {"grid": successes(90 if name == "e0" else 100)})
+        srcs.append(f"{run}:{ev}")
+    build_report(srcs, tmp_path / "rep")
+    rows = json.loads((tmp_path / "rep" / "cross_town.json").read_text())["rows"]
+    assert [r["seeds"] if isinstance(r["success_pct"], dict) else 1 for r in rows] == [2, 1]
+    assert rows[0]["success_pct"]["mean"] == 95.0
+
+
 def test_per_seed_table_lists_every_seed_on_every_map_with_its_red_lights(tmp_path: Path) -> None:
     srcs = []
     for seed, (g, t) in enumerate(((90, 40), (70, 10))):

@@ -333,8 +333,8 @@ TUNED = [
     ("coral-clipinf.toml", "coral.toml", "ppo.clip_reward"),
     ("coral-1env.toml", "coral.toml", "train.n_envs"),
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),
-    ("coral-stuckend.toml", "coral-recommended.toml", "train.stuck_end_steps"),
-    ("coral-turns.toml", "coral-recommended.toml", "curriculum.turn_fraction"),
+    ("coral-stuckend.toml", "coral-stop.toml", "train.stuck_end_steps"),
+    ("coral-turns.toml", "coral-stop.toml", "curriculum.turn_fraction"),
     ("coral-gamma.toml", "coral-beta-traffic.toml", "ppo.gamma"),
     ("coral-traffic-follow.toml", "coral-traffic.toml", "reward.safety.follow_decel_mps2"),
 ]
@@ -371,28 +371,34 @@ def test_a_traffic_config_changes_only_the_traffic(name: str, base: str) -> None
 _TOWN05 = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "carla" / "Town05.xodr"
 
 
-@pytest.mark.skipif(not _TOWN05.is_file(), reason=f"the CARLA maps are not at {_TOWN05.parent} (learning.toml trains on Town05)")
-def test_the_recommended_config_is_the_learning_study_arm_that_measured_it() -> None:
-    """coral-recommended.toml combines several keys; its numbers are the
-    learning study's stop-kl-long arm (a config plus a study `set`), so the
-    two must not drift apart."""
+#: The configs that combine several keys, and the study arm (a config plus a
+#: study `set`) whose numbers they are: the two must not drift apart.
+COMBINED = [
+    ("coral-stop.toml", "learning.toml", "stop-kl-long"),
+    ("coral-recommended.toml", "stuck-end.toml", "stuckend"),
+]
+
+
+@pytest.mark.skipif(not _TOWN05.is_file(), reason=f"the CARLA maps are not at {_TOWN05.parent} (the studies train on Town05)")
+@pytest.mark.parametrize("name, study, arm_name", COMBINED)
+def test_each_combined_config_is_the_study_arm_that_measured_it(name: str, study: str, arm_name: str) -> None:
     from coral.config import DEFAULT_CONFIG, as_dict
     from coral.studies.spec import load_study
 
-    arm = load_study(DEFAULT_CONFIG.parent / "studies" / "learning.toml").arm("stop-kl-long")
+    arm = load_study(DEFAULT_CONFIG.parent / "studies" / study).arm(arm_name)
     measured = _flat(as_dict(load_config(arm.config, arm.set)))
-    recommended = _flat(as_dict(load_config(DEFAULT_CONFIG.parent / "coral-recommended.toml")))
-    assert measured.keys() == recommended.keys()
-    assert [k for k in measured if measured[k] != recommended[k] and k != "source"] == []
+    combined = _flat(as_dict(load_config(DEFAULT_CONFIG.parent / name)))
+    assert measured.keys() == combined.keys()
+    assert [k for k in measured if measured[k] != combined[k] and k != "source"] == []
     paper = _flat(as_dict(CFG))
-    assert recommended["ppo.action_dist"] == "squashed_gaussian" and paper["ppo.action_dist"] == "gaussian"
+    assert combined["ppo.action_dist"] == "squashed_gaussian" and paper["ppo.action_dist"] == "gaussian"
 
 
 def test_every_tuned_config_is_tested_against_its_base() -> None:
     from coral.config import DEFAULT_CONFIG
 
     assert {p.name for p in DEFAULT_CONFIG.parent.glob("coral-*.toml")} == {name for name, _, _ in TUNED} | {
-        name for name, _ in WORLDS} | {"coral-recommended.toml"}
+        name for name, _ in WORLDS} | {name for name, _, _ in COMBINED}
     for name, base in [(n, b) for n, b, _ in TUNED] + WORLDS:
         assert f'base = "{base}"' in (DEFAULT_CONFIG.parent / name).read_text(), name
 

@@ -120,8 +120,11 @@ class Run:
     @property
     def config_key(self) -> tuple[Any, ...]:
         """Everything but the seed: runs with equal keys are seeds of one
-        configuration."""
-        return tuple((k, self.info[k]) for k in sorted(RUN_FIELDS) if k != "seed")
+        configuration. The config file counts by its name: seeds trained
+        from two checkouts name the same file by two paths (what the file
+        held is compared key by key, :func:`_setting_keys`)."""
+        return tuple((k, Path(str(self.info[k])).name if k == "config" else self.info[k])
+                     for k in sorted(RUN_FIELDS) if k != "seed")
 
     @property
     def seed(self) -> int:
