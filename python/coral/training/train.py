@@ -63,7 +63,8 @@ class RunSpec:
 
 def env_config(cfg: Config, stage: dict[str, Any], system: System | str = "coral") -> dict[str, Any]:
     """The training env's config: the run's step limit, the stage's
-    parameters, the run's traffic and what the system needs (LiDAR bins, camera, episode ends)."""
+    parameters, the run's traffic and what the system needs (LiDAR bins,
+    camera, episode ends)."""
     if isinstance(system, str):
         system = get_system(system)
     out = {
