@@ -370,7 +370,7 @@ def _validate(c: Config, src: str) -> None:
     if len(ts) != N_STAGES or not all(0.0 <= v <= 1.0 for v in ts):
         raise bad("curriculum.traffic_scale", ts, f"need {N_STAGES} fractions in [0, 1], one per stage")
     tf = c.curriculum.turn_fraction
-    if len(tf) != N_STAGES or not all(isinstance(f, (int, float)) and 0.0 <= f <= 1.0 for f in tf):
+    if len(tf) != N_STAGES or not all(0.0 <= f <= 1.0 for f in tf):
         raise bad("curriculum.turn_fraction", tf, f"need {N_STAGES} fractions in [0, 1], one per stage")
     if len(c.stage) != N_STAGES:
         raise bad("stage", f"{len(c.stage)} tables", f"need {N_STAGES} [[stage]] tables")
