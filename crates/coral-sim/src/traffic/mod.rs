@@ -531,10 +531,11 @@ impl Npc {
     }
 }
 
-/// An agent's centre on a lane, for the leader search: sorted by (lane, s).
+/// An agent's centre on a lane, for the leader search: each lane's entries
+/// are listed in (lane, s) order (`Traffic::occ_next`).
 #[derive(Debug, Clone, Copy)]
 struct Occ {
-    /// Sort key: the lane in the high half, `s` as f32 bits (ordered like
+    /// Order key: the lane in the high half, `s` as f32 bits (ordered like
     /// the values, `s` being >= 0) in the low half.
     key: u64,
     lane: LaneId,
@@ -702,9 +703,12 @@ pub struct Traffic {
     /// route runs only over driving lanes, the planner's rule) and the
     /// NPCs' leaders both read them.
     ped_road_hits: Vec<(u32, LaneHit)>,
-    /// Per map lane: index of its first entry in the sorted `occ` (u32::MAX:
-    /// none), set for the leader search and cleared after it.
+    /// Per map lane: index of its first entry in `occ` (u32::MAX: none),
+    /// set for the leader search and cleared after it.
     lane_first_occ: Vec<u32>,
+    /// Per `occ` entry: the next entry on its lane in (lane, s, agent)
+    /// order (u32::MAX: the last).
+    occ_next: Vec<u32>,
     /// Per pedestrian: the heading bits its body's yaw was computed for.
     ped_yaw: Vec<(u64, u64, f64)>,
     /// Radius of the NPC body's corners about its centre, m.
@@ -752,6 +756,7 @@ impl Traffic {
             ped_centres: NearPoints::default(),
             ped_road_hits: Vec::new(),
             lane_first_occ: Vec::new(),
+            occ_next: Vec::new(),
             ped_yaw: Vec::new(),
             body_radius_m: half_length_m.hypot(half_width_m),
             ped_ahead: None,
@@ -860,6 +865,7 @@ impl Traffic {
         self.npcs.resize(n, Npc::idle());
         let cap = 2 * n + 16;
         self.occ.reserve(cap.saturating_sub(self.occ.capacity()));
+        self.occ_next.reserve(cap.saturating_sub(self.occ_next.capacity()));
         self.plans.resize(n, Plan::default());
         self.requests.reserve((n + 1).saturating_sub(self.requests.capacity()));
         self.want.reserve((4 * MAX_GRANTS).saturating_sub(self.want.capacity()));
@@ -900,6 +906,7 @@ impl Traffic {
             // Each pedestrian on a crossing: two points, a few lanes each.
             let cap = 2 * n + 16 + 8 * self.peds.peds.len();
             self.occ.reserve(cap.saturating_sub(self.occ.capacity()));
+            self.occ_next.reserve(cap.saturating_sub(self.occ_next.capacity()));
             self.bodies.reserve((self.n_parked + n + self.peds.peds.len()).saturating_sub(self.bodies.capacity()));
         }
         self.ped_road_hits.clear();
@@ -1450,10 +1457,29 @@ impl Traffic {
             let half = PEDESTRIAN_RADIUS_M + PED_CLEAR_M;
             self.occ.push(Occ { key, lane: h.lane, s: h.s, agent: first_ped + j, half_length_m: half, v: 0.0 });
         }
-        self.occ.sort_unstable_by_key(|o| (o.key, o.agent));
-        // Backwards, so that each lane keeps its first entry.
-        for (k, o) in self.occ.iter().enumerate().rev() {
-            self.lane_first_occ[o.lane as usize] = k as u32;
+        // Each lane's entries as a list in (key, agent) order: lanes hold a
+        // few entries each, so inserting into their lists costs less than
+        // sorting the whole table (and gives each lane the same order).
+        self.occ_next.clear();
+        self.occ_next.resize(self.occ.len(), u32::MAX);
+        for k in 0..self.occ.len() {
+            let o = &self.occ[k];
+            let before = |j: u32| {
+                let q = &self.occ[j as usize];
+                (q.key, q.agent) > (o.key, o.agent)
+            };
+            let head = self.lane_first_occ[o.lane as usize];
+            if head == u32::MAX || before(head) {
+                self.occ_next[k] = head;
+                self.lane_first_occ[o.lane as usize] = k as u32;
+            } else {
+                let mut p = head as usize;
+                while self.occ_next[p] != u32::MAX && !before(self.occ_next[p]) {
+                    p = self.occ_next[p] as usize;
+                }
+                self.occ_next[k] = self.occ_next[p];
+                self.occ_next[p] = k as u32;
+            }
         }
 
         let ego_corners = Obb::new(ego.center, ego.yaw_rad, ego.half_length_m, ego.half_width_m).corners();
@@ -1487,11 +1513,10 @@ impl Traffic {
                     break;
                 }
                 let lane = n.path[k];
-                let lo = match self.lane_first_occ[lane as usize] {
-                    u32::MAX => self.occ.len(),
-                    k => k as usize,
-                };
-                for o in self.occ[lo..].iter().take_while(|o| o.lane == lane) {
+                let mut next = self.lane_first_occ[lane as usize];
+                while next != u32::MAX {
+                    let o = &self.occ[next as usize];
+                    next = self.occ_next[next as usize];
                     if o.agent == i as u32 || (k == 0 && o.s <= n.s) {
                         continue;
                     }
