@@ -335,6 +335,7 @@ TUNED = [
     ("coral-prior.toml", "coral.toml", "ppo.exploration_prior"),
     ("coral-stuckend.toml", "coral-stop.toml", "train.stuck_end_steps"),
     ("coral-turns.toml", "coral-stop.toml", "curriculum.turn_fraction"),
+    ("coral-stuckend-turns.toml", "coral-stuckend.toml", "curriculum.turn_fraction"),
     ("coral-gamma.toml", "coral-beta-traffic.toml", "ppo.gamma"),
     ("coral-traffic-follow.toml", "coral-traffic.toml", "reward.safety.follow_decel_mps2"),
 ]
