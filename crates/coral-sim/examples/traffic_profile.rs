@@ -1,7 +1,8 @@
 //! A fixed workload for profilers: the traffic bench's batch (N = 64 envs
 //! on the default town, 30 NPC vehicles and 20 pedestrians each, driven by
 //! the autopilot), stepped on one thread. Arguments: steps (200), threads
-//! (1; 0 is rayon's global pool), envs (64).
+//! (1; 0 is rayon's global pool), envs (64), and an OpenDRIVE file to run
+//! on instead of the default town.
 //!
 //! ```text
 //! cargo build --release -p coral-sim --example traffic_profile
@@ -39,7 +40,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // Fewer envs than the bench's 64 show what the batch's size costs: the
     // instructions per env step stay the same, the time does not.
     let n_envs = count_arg(3, "envs", 64)?;
-    let world = Arc::new(World::town(coral_sim::town::DEFAULT_PRESET, 0)?);
+    // An OpenDRIVE file instead of the default town (the bench's Town05).
+    let world = Arc::new(match std::env::args().nth(4) {
+        Some(path) => World::from_xodr(std::path::Path::new(&path), &Default::default())?,
+        None => World::town(coral_sim::town::DEFAULT_PRESET, 0)?,
+    });
     let (mut batch, mut actions) = common::batch(&world, common::pedestrian_cfg(&world), n_envs, threads);
     let mut stepping = std::time::Duration::ZERO;
     for _ in 0..steps {

@@ -6,6 +6,13 @@ use serde::{Deserialize, Serialize};
 /// A point or vector in the map plane, metres.
 pub type Vec2 = nalgebra::Vector2<f64>;
 
+/// Segments per box of [`Polyline::segment_boxes`].
+pub const SEGMENT_BOX_LEN: usize = 16;
+
+/// How far [`Polyline::segment_boxes`] grows each box, m: far more than
+/// the rounding of a foot point at map coordinates (1e-12 m at 10 km).
+const BOX_SLACK_M: f64 = 1e-6;
+
 /// Wraps an angle to (-pi, pi].
 #[inline]
 pub fn wrap_angle(a: f64) -> f64 {
@@ -222,20 +229,78 @@ impl Polyline {
         let hi = hi.min(n).max(1);
         let lo = lo.min(hi - 1);
         // The scan compares squared distances only; the one winner gets
-        // its lateral coordinate (a square root) after. Same arithmetic as
-        // `project_on_segment`, so the same segment and bits.
-        let dist2 = |i: usize| {
-            let a = self.points[i];
-            let len = self.cum[i + 1] - self.cum[i];
-            let d = (self.points[i + 1] - a) / len;
-            let u = (p - a).dot(&d).clamp(0.0, len);
-            (p - (a + d * u)).norm_squared()
-        };
-        let (mut best, mut best_d2) = (lo, dist2(lo));
+        // its lateral coordinate (a square root) after.
+        let (mut best, mut best_d2) = (lo, self.segment_dist2(p, lo));
         for i in lo + 1..hi {
-            let d2 = dist2(i);
+            let d2 = self.segment_dist2(p, i);
             if d2 < best_d2 {
                 (best, best_d2) = (i, d2);
+            }
+        }
+        self.project_on_segment(p, best)
+    }
+
+    /// Squared distance from `p` to segment `i`: the arithmetic of
+    /// `project_on_segment`, so the same segment wins with the same bits.
+    #[inline]
+    fn segment_dist2(&self, p: &Vec2, i: usize) -> f64 {
+        let a = self.points[i];
+        let len = self.cum[i + 1] - self.cum[i];
+        let d = (self.points[i + 1] - a) / len;
+        let u = (p - a).dot(&d).clamp(0.0, len);
+        (p - (a + d * u)).norm_squared()
+    }
+
+    /// Boxes (min, max) of the segments in runs of [`SEGMENT_BOX_LEN`], for
+    /// [`Polyline::project_boxed`]. Each is grown by a micrometre: a foot
+    /// point computed with rounding lies inside its segment's box.
+    pub fn segment_boxes(&self) -> Vec<(Vec2, Vec2)> {
+        let n = self.points.len() - 1;
+        (0..n)
+            .step_by(SEGMENT_BOX_LEN)
+            .map(|i0| {
+                let pts = &self.points[i0..=(i0 + SEGMENT_BOX_LEN).min(n)];
+                let (lo, hi) = pts.iter().fold((pts[0], pts[0]), |(lo, hi), q| (lo.inf(q), hi.sup(q)));
+                (lo - Vec2::repeat(BOX_SLACK_M), hi + Vec2::repeat(BOX_SLACK_M))
+            })
+            .collect()
+    }
+
+    /// [`Polyline::project`], bit for bit, for long polylines: the run of
+    /// segments whose box (`boxes`, from [`Polyline::segment_boxes`]) is
+    /// nearest `p` gives a first bound, and every run whose box lies farther
+    /// than the nearest segment so far is skipped. The winner is
+    /// `project`'s: the nearest segment, the first of equals.
+    pub fn project_boxed(&self, p: &Vec2, boxes: &[(Vec2, Vec2)]) -> Projection {
+        let n = self.points.len() - 1;
+        debug_assert_eq!(boxes.len(), n.div_ceil(SEGMENT_BOX_LEN));
+        let box_d2 = |(lo, hi): &(Vec2, Vec2)| {
+            let dx = (lo.x - p.x).max(p.x - hi.x).max(0.0);
+            let dy = (lo.y - p.y).max(p.y - hi.y).max(0.0);
+            dx * dx + dy * dy
+        };
+        let run = |k: usize| k * SEGMENT_BOX_LEN..((k + 1) * SEGMENT_BOX_LEN).min(n);
+        let mut first = 0;
+        let mut first_d2 = f64::INFINITY;
+        for (k, b) in boxes.iter().enumerate() {
+            let d2 = box_d2(b);
+            if d2 < first_d2 {
+                (first, first_d2) = (k, d2);
+            }
+        }
+        let (mut best, mut best_d2) = (usize::MAX, f64::INFINITY);
+        let scan = |k: usize, best: &mut usize, best_d2: &mut f64| {
+            for i in run(k) {
+                let d2 = self.segment_dist2(p, i);
+                if d2 < *best_d2 || (d2 == *best_d2 && i < *best) {
+                    (*best, *best_d2) = (i, d2);
+                }
+            }
+        };
+        scan(first, &mut best, &mut best_d2);
+        for (k, b) in boxes.iter().enumerate() {
+            if k != first && box_d2(b) <= best_d2 {
+                scan(k, &mut best, &mut best_d2);
             }
         }
         self.project_on_segment(p, best)
@@ -319,6 +384,34 @@ mod tests {
 
     fn l_shape() -> Polyline {
         Polyline::new(vec![Vec2::new(0.0, 0.0), Vec2::new(10.0, 0.0), Vec2::new(10.0, 5.0)]).unwrap()
+    }
+
+    #[test]
+    fn project_boxed_is_project_bit_for_bit() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        // Far from the origin (as georeferenced maps are), winding back on
+        // itself (a spiral: many segments near one point), with runs that
+        // end mid-box, repeated points and one straight two-point line.
+        let base = Vec2::new(3_512.25, -1_204.5);
+        let spiral: Vec<Vec2> = (0..203).map(|k| {
+            let a = 0.11 * k as f64;
+            base + Vec2::new(a.cos(), a.sin()) * (2.0 + 0.05 * k as f64)
+        }).collect();
+        let zigzag: Vec<Vec2> = (0..37).map(|k| base + Vec2::new(k as f64, if k % 2 == 0 { 0.0 } else { 0.7 })).collect();
+        let lines = [Polyline::new(spiral).unwrap(), Polyline::new(zigzag).unwrap(),
+                     Polyline::new(vec![base, base + Vec2::new(4.0, 3.0)]).unwrap(), l_shape()];
+        for line in &lines {
+            let boxes = line.segment_boxes();
+            assert_eq!(boxes.len(), (line.points().len() - 1).div_ceil(SEGMENT_BOX_LEN));
+            let mut probes: Vec<Vec2> = line.points().to_vec(); // exact ties at the vertices
+            probes.extend((0..2000).map(|_| base + Vec2::new(60.0 * rng.random::<f64>() - 20.0, 40.0 * rng.random::<f64>() - 20.0)));
+            for p in &probes {
+                let (a, b) = (line.project(p), line.project_boxed(p, &boxes));
+                assert_eq!((a.s.to_bits(), a.t.to_bits(), a.segment, a.dist2.to_bits()),
+                           (b.s.to_bits(), b.t.to_bits(), b.segment, b.dist2.to_bits()), "at {p:?}");
+            }
+        }
     }
 
     #[test]

@@ -421,6 +421,11 @@ pub struct TrafficTables {
     pub parking: ParkingTable,
     /// Per map lane: the box of its centreline's points (min, max), m.
     pub lane_bounds: Vec<(Vec2, Vec2)>,
+    /// Every lane's centreline's segment boxes
+    /// ([`crate::geom::Polyline::segment_boxes`]), lane after lane; lane
+    /// `l`'s are `segment_boxes[box_start[l]..box_start[l + 1]]`.
+    segment_boxes: Vec<(Vec2, Vec2)>,
+    box_start: Vec<u32>,
     /// Built on first use: only pedestrians need it, and its pairwise
     /// search costs up to a second on a CARLA town.
     walk: std::sync::OnceLock<WalkTable>,
@@ -439,7 +444,20 @@ impl TrafficTables {
                 pts.iter().fold((pts[0], pts[0]), |(lo, hi), p| (lo.inf(p), hi.sup(p)))
             })
             .collect();
-        TrafficTables { conflicts, spawn, parking, lane_bounds, walk: std::sync::OnceLock::new() }
+        let mut segment_boxes = Vec::new();
+        let mut box_start = vec![0];
+        for l in map.lanes() {
+            segment_boxes.extend(l.centerline.segment_boxes());
+            box_start.push(segment_boxes.len() as u32);
+        }
+        TrafficTables { conflicts, spawn, parking, lane_bounds, segment_boxes, box_start, walk: std::sync::OnceLock::new() }
+    }
+
+    /// `map.lane(lane).centerline.project(p)`, bit for bit, at a fraction of
+    /// its cost on a CARLA town's long lanes (hundreds of segments).
+    pub fn project_on_lane(&self, map: &Map, lane: LaneId, p: &Vec2) -> crate::geom::Projection {
+        let (a, b) = (self.box_start[lane as usize] as usize, self.box_start[lane as usize + 1] as usize);
+        map.lane(lane).centerline.project_boxed(p, &self.segment_boxes[a..b])
     }
 
     /// The walk graph of `map` (the map these tables were built for).
@@ -1553,7 +1571,7 @@ impl Traffic {
                         if c.x < lo.x - far || c.x > hi.x + far || c.y < lo.y - far || c.y > hi.y + far {
                             continue;
                         }
-                        let pr = lane.centerline.project(c);
+                        let pr = tables.project_on_lane(map, n.path[k], c);
                         if pr.s <= 0.0 || pr.s >= lane.length() || pr.t.abs() > self.half_width_m + EGO_BODY_MARGIN_M {
                             continue;
                         }
