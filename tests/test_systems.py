@@ -164,6 +164,21 @@ def test_stuck_end_is_off_in_the_paper_config_and_ends_stage_0_and_1_episodes_wh
         load_config(overrides={"train.stuck_end_steps": -1})
 
 
+def test_stuck_end_reward_is_none_in_the_paper_config_and_the_stuck_value_when_set() -> None:
+    from coral.sim.quantities import REASONS
+    from coral.rewards.stage_aware import StageAwareReward
+
+    code = {name: c for c, name in REASONS.items()}
+    reasons = np.array([code["stuck"], code["timeout"], code["collision"], 0], np.uint8)
+    q = np.zeros((len(reasons), len(QUANTITY)), np.float32)
+    assert CFG.reward.terminal.stuck == 0.0
+    assert list(StageAwareReward(CFG.reward, stage=2).terminal(q, reasons)) == [0.0, -10.0, -60.0, 0.0]
+    tuned = load_config(ROOT / "configs" / "coral-stuckend-turns-stuckpen.toml")
+    assert list(StageAwareReward(tuned.reward, stage=2).terminal(q, reasons)) == [-60.0, -10.0, -60.0, 0.0]
+    with pytest.raises(ConfigError, match="reward.terminal.stuck"):
+        load_config(overrides={"reward.terminal.stuck": "a lot"})
+
+
 def test_turn_fraction_is_off_in_the_paper_config_and_makes_training_routes_turn_when_on() -> None:
     from coral.evaluation.route_kinds import route_kind
     from coral.training.curriculum import Curriculum

@@ -172,6 +172,9 @@ class Terminal:
     overspeed: float
     #: On the red-light episode end (``train.red_light_end``), when on.
     red_light: float
+    #: On a stuck episode end (the stage tolerances' stuck criterion, or
+    #: ``train.stuck_end_steps``); 0 = the paper's, which lists none.
+    stuck: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -156,6 +156,7 @@ class StageAwareReward:
         out = np.where(reasons == _REASON["timeout"], t.timeout, out)
         out = np.where(reasons == _REASON["overspeed"], t.overspeed, out)
         out = np.where(reasons == _REASON["red_light"], t.red_light, out)
+        out = np.where(reasons == _REASON["stuck"], t.stuck, out)
         return out
 
     # -- RewardFn -----------------------------------------------------------
