@@ -391,8 +391,9 @@ mod tests {
         use rand::{RngExt, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         // Far from the origin (as georeferenced maps are), winding back on
-        // itself (a spiral: many segments near one point), with runs that
-        // end mid-box, repeated points and one straight two-point line.
+        // itself (a spiral: many segments near one point), a zigzag whose
+        // last box is partly filled, and one two-point line; the vertices
+        // as probes give exact ties between neighbouring segments.
         let base = Vec2::new(3_512.25, -1_204.5);
         let spiral: Vec<Vec2> = (0..203).map(|k| {
             let a = 0.11 * k as f64;
@@ -404,7 +405,7 @@ mod tests {
         for line in &lines {
             let boxes = line.segment_boxes();
             assert_eq!(boxes.len(), (line.points().len() - 1).div_ceil(SEGMENT_BOX_LEN));
-            let mut probes: Vec<Vec2> = line.points().to_vec(); // exact ties at the vertices
+            let mut probes: Vec<Vec2> = line.points().to_vec();
             probes.extend((0..2000).map(|_| base + Vec2::new(60.0 * rng.random::<f64>() - 20.0, 40.0 * rng.random::<f64>() - 20.0)));
             for p in &probes {
                 let (a, b) = (line.project(p), line.project_boxed(p, &boxes));
