@@ -179,6 +179,25 @@ def test_stuck_end_reward_is_none_in_the_paper_config_and_the_stuck_value_when_s
         load_config(overrides={"reward.terminal.stuck": "a lot"})
 
 
+def test_tolerance_end_reward_is_none_in_the_paper_config_and_the_tolerance_value_when_set() -> None:
+    from coral.sim.quantities import REASONS
+    from coral.rewards.stage_aware import StageAwareReward
+
+    code = {name: c for c, name in REASONS.items()}
+    ends = ["sidewalk", "off_road", "off_route", "opposite_lane", "lane_departure", "stuck", "timeout", "goal"]
+    reasons = np.array([code[k] for k in ends] + [0], np.uint8)
+    q = np.zeros((len(reasons), len(QUANTITY)), np.float32)
+    q[:, QUANTITY["route_initial"]] = 25.0  # s_d = 1
+    assert CFG.reward.terminal.tolerance == 0.0
+    goal = 100.0 * (1 + 0.4 * 2)
+    paper = StageAwareReward(CFG.reward, stage=2).terminal(q, reasons)
+    assert list(paper) == [0.0] * 5 + [0.0, -10.0, goal, 0.0]
+    tuned = load_config(ROOT / "configs" / "coral-stuckend-turns-tolpen.toml")
+    assert list(StageAwareReward(tuned.reward, stage=2).terminal(q, reasons)) == [-60.0] * 5 + [-60.0, -10.0, goal, 0.0]
+    with pytest.raises(ConfigError, match="reward.terminal.tolerance"):
+        load_config(overrides={"reward.terminal.tolerance": [1]})
+
+
 def test_turn_fraction_is_off_in_the_paper_config_and_makes_training_routes_turn_when_on() -> None:
     from coral.evaluation.route_kinds import route_kind
     from coral.training.curriculum import Curriculum

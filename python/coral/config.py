@@ -175,6 +175,10 @@ class Terminal:
     #: On a stuck episode end (the stage tolerances' stuck criterion, or
     #: ``train.stuck_end_steps``); 0 = the paper's, which lists none.
     stuck: float = 0.0
+    #: On an episode end by a stage tolerance (sidewalk, off-road, off-route,
+    #: opposite-lane steps) or the optional lane-departure criterion; 0 = the
+    #: paper's, which lists none.
+    tolerance: float = 0.0
 
 
 @dataclass(frozen=True)

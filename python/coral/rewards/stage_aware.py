@@ -26,6 +26,10 @@ TERMS = ("mission", "route", "safety", "smoothness", "rules")
 EXTRA = ("terminal", "total")
 
 _REASON = {name: code for code, name in REASONS.items()}
+#: The episode ends by a stage tolerance (and the lane-departure criterion):
+#: reward.terminal.tolerance's.
+_TOLERANCE_ENDS = np.array([_REASON[k] for k in ("sidewalk", "off_road", "off_route", "opposite_lane",
+                                                  "lane_departure")], np.uint8)
 
 
 def _col(q: npt.NDArray[np.float32], name: str) -> F:
@@ -157,6 +161,7 @@ class StageAwareReward:
         out = np.where(reasons == _REASON["overspeed"], t.overspeed, out)
         out = np.where(reasons == _REASON["red_light"], t.red_light, out)
         out = np.where(reasons == _REASON["stuck"], t.stuck, out)
+        out = np.where(np.isin(reasons, _TOLERANCE_ENDS), t.tolerance, out)
         return out
 
     # -- RewardFn -----------------------------------------------------------
