@@ -423,6 +423,20 @@ def test_real_tiny_study_on_the_local_pool_then_report_on_the_copy(local_run: Pa
         text = (tmp_path / "report" / f"{t}.md").read_text()
         assert "autopilot" in text and "random" in text, t
     assert "grid" in (tmp_path / "report" / "cross_town.md").read_text()
+    # Where the study's config is gone (a frozen worktree deleted), the
+    # stages come from a run's config.json, base merged: the same route
+    # lengths as the config itself.
+    from coral.evaluation.protocol import load_stages
+
+    study_json = into / "study.json"
+    st = json.loads(study_json.read_text())
+    was = st["study"]["arms"][0]["config"]
+    for a in st["study"]["arms"]:
+        a["config"] = str(tmp_path / "gone" / "coral-x.toml")
+    study_json.write_text(json.dumps(st))
+    moved = report_inputs(into, tmp_path / "r2")["config"]
+    assert moved is not None and Path(moved).name == "config.json"
+    assert load_stages(moved) == load_stages(was)
     # a rerun finds everything done and starts nothing
     assert main(["study", "run", str(TINY), "--out", str(local_run), "--quiet"]) == 0
     assert all((read_record(local_run, j) or {})["attempts"] == 1 for j in load_jobs(local_run)[1])

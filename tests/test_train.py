@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -248,3 +249,37 @@ def test_a_run_killed_at_a_random_moment_resumes_exactly(uninterrupted: Path, tm
         pytest.skip("the run finished before it could be killed")
     assert main(["train", "--out", str(out), "--resume", "--quiet"]) == 0
     assert_same_params(uninterrupted, out)
+
+
+def test_training_ends_tool_replays_a_checkpoint_in_its_training_env(run_dir: Path) -> None:
+    """tools/training_ends.py plays the checkpoint's stage with sampled
+    actions: every episode it counts ended for a simulator reason, and each
+    end's summed terminal term is the config's reward for that end."""
+    import importlib.util
+
+    from coral.sim.quantities import REASONS
+
+    spec = importlib.util.spec_from_file_location("training_ends", Path(__file__).parents[1] / "tools" /
+                                                  "training_ends.py")
+    assert spec is not None and spec.loader is not None
+    tool = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = tool  # its dataclass looks its module up there
+    spec.loader.exec_module(tool)
+    ckpt = sorted((run_dir / "checkpoints").glob("step_*"), key=lambda d: int(d.name.split("_")[1]))[-1]
+    ends = tool.play(run_dir, ckpt.name, steps=400)
+    starts = json.loads((run_dir / "run.json").read_text())["stage_starts"]
+    assert ends.step == int(ckpt.name.split("_")[1])
+    assert ends.stage == max(k for k, s in enumerate(starts) if s <= ends.step)
+    assert sum(ends.count.values()) >= ends.n_envs, "150-step episodes: each env ends at least two in 400 steps"
+    assert set(ends.count) <= set(REASONS.values())
+    t = load_config(overrides=TINY).reward.terminal
+    fixed = {"collision": t.crash, "timeout": t.timeout, "stuck": t.stuck, "off_route": t.tolerance,
+             "off_road": t.tolerance, "sidewalk": t.tolerance, "opposite_lane": t.tolerance}
+    for reason, n in ends.count.items():
+        assert len(ends.completion[reason]) == n and len(ends.terms[reason]["terminal"]) == n
+        if reason in fixed:
+            assert ends.terms[reason]["terminal"] == [fixed[reason]] * n, reason
+        elif reason == "goal":
+            assert min(ends.terms[reason]["terminal"]) > 0
+    with pytest.raises(SystemExit, match="not found"):
+        tool.play(run_dir, "step_1", steps=1)

@@ -59,9 +59,14 @@ def load_stages(path: str | Path | None = None) -> list[dict[str, Any]]:
     first; a missing tolerance key becomes None (criterion inactive)."""
     p = Path(path) if path is not None else PAPER_CONFIG
     try:
-        doc = read_tables(p)
+        # A run's config.json holds the config as the run read it, its base
+        # merged: it stands alone where the run's config.toml names a base
+        # that is not beside it.
+        doc = json.loads(p.read_text()) if p.suffix == ".json" else read_tables(p)
     except FileNotFoundError:
         raise ConfigError(f"{p}: config file not found (pass a stage explicitly or --config PATH)") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{p}: invalid JSON: {e}") from None
     stages = doc.get("stage")
     if not isinstance(stages, list) or not stages:
         raise ConfigError(f"{p}: no [[stage]] tables")

@@ -175,8 +175,10 @@ def report_inputs(study_dir: Path, out: Path) -> dict[str, Any]:
     config = arms[first]["config"]
     if not Path(config).is_file():
         # study.json names the config where the study ran; a copy of the
-        # study directory elsewhere has each run's own copy of it.
-        copies = [study_dir / j.out / "config.toml" for j in trains if j.arm == first]
+        # study directory elsewhere has each run's own record of it, the
+        # config as read with its base merged (its config.toml may name a
+        # base that is not beside it).
+        copies = [study_dir / j.out / "config.json" for j in trains if j.arm == first]
         config = next((str(c) for c in copies if c.is_file()), None)
     return {"sources": sources, "factorial": factorial, "lidar": lidar, "config": config,
             "stage_references": stage_refs, "missing": sorted(set(missing))}
