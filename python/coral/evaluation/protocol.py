@@ -53,8 +53,8 @@ StepHook = Callable[[BatchEnv, Sequence[int], Sequence[int], npt.NDArray[np.floa
 
 
 def load_stages(path: str | Path | None = None) -> list[dict[str, Any]]:
-    """The ``[[stage]]`` tables of a CORAL config (default
-    :data:`PAPER_CONFIG`) as StageParams dicts (d_min_m, d_max_m, tolerances,
+    """The ``[[stage]]`` tables of a CORAL config (a TOML file or a run's
+    config.json; default :data:`PAPER_CONFIG`) as StageParams dicts (d_min_m, d_max_m, tolerances,
     off_route, and the stage's own traffic densities where it sets them), stage 0
     first; a missing tolerance key becomes None (criterion inactive)."""
     p = Path(path) if path is not None else PAPER_CONFIG
