@@ -22,31 +22,17 @@ every episode.
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
 
-from coral import BatchEnv
-from coral.evaluation.protocol import eval_config, load_episode_list
-from coral.sim.maps import load_world
+import eval_replay
 from coral.sim.quantities import QUANTITY
-from coral.systems.models import load_policy
 
 #: Road steps by |curvature| (1/m): straight below 0.01 (radius > 100 m),
 #: gentle up to 0.05 (radius 20-100 m), curved above.
 CURVATURE_EDGES = (0.01, 0.05)
 #: Road steps by speed (m/s).
 SPEED_EDGES = (2.0, 5.0)
-
-
-def _map_spec(eval_dir: Path, label: str) -> str:
-    from coral.evaluation.runs import map_label
-
-    for spec in json.loads((eval_dir / "eval.json").read_text()).get("maps", []):
-        if map_label(str(spec)) == label:
-            return str(spec)
-    raise SystemExit(f"{eval_dir / 'eval.json'}: no map labelled {label!r} (pass --map-spec)")
 
 
 def _row(name: str, lat: np.ndarray, mask: np.ndarray, seg: np.ndarray, total: float) -> str:
@@ -68,27 +54,17 @@ def _row(name: str, lat: np.ndarray, mask: np.ndarray, seg: np.ndarray, total: f
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", required=True, help="run directory (its final/) or a directory holding model.zip")
-    ap.add_argument("--eval", required=True, help="coral eval output directory")
-    ap.add_argument("--map-label", default=None, help="map subdirectory of the eval (default: the only one)")
-    ap.add_argument("--map-spec", default=None, help="the map itself (default: from eval.json)")
+    eval_replay.add_arguments(ap)
     ap.add_argument("--n", type=int, default=100, help="episodes to replay, the eval's first (default 100)")
     ap.add_argument("--all", action="store_true", help="count the steps of every episode, not only goals")
     args = ap.parse_args()
     if args.n < 1:
         raise SystemExit(f"--n {args.n}: must be >= 1")
 
-    ev = Path(args.eval)
-    label = args.map_label or next(p.name for p in sorted(ev.iterdir()) if (p / "results.jsonl").is_file())
-    rows = sorted((json.loads(x) for x in (ev / label / "results.jsonl").read_text().splitlines()),
-                  key=lambda r: r["index"])[: args.n]
-    episodes = load_episode_list(ev / label / "episodes.jsonl")
-    eps = [episodes[r["index"]] for r in rows]
-    policy = load_policy(args.model)
-    world = load_world(args.map_spec or _map_spec(ev, label))
-    n = len(eps)
-    cfg = eval_config(None, policy.env_config)
-    env = BatchEnv(world, n, json.dumps(cfg), seed=0, threads=1, episodes=eps)
+    replay = eval_replay.EvalReplay.from_args(args)
+    rows = replay.rows[: args.n]
+    policy, env, cfg = replay.env(rows)
+    n = len(rows)
     names = ("lateral_deviation", "in_junction", "curvature", "speed", "steer")
     col = {k: QUANTITY[k] for k in names}
     per_ep: list[list[np.ndarray]] = [[] for _ in range(n)]
@@ -111,12 +87,12 @@ def main() -> None:
             break
     keep = [i for i in range(n) if args.all or reasons[i] == "goal"]
     if not keep:
-        raise SystemExit(f"{ev / label}: none of the {n} replayed episodes reached the goal (pass --all)")
+        raise SystemExit(f"{replay.where}: none of the {n} replayed episodes reached the goal (pass --all)")
     data = np.concatenate([np.stack(per_ep[i]) for i in keep])
     seg = np.concatenate([np.full(len(per_ep[i]), i) for i in keep])
     lat, junc, curv, speed = data[:, 0], data[:, 1] > 0.5, np.abs(data[:, 2]), data[:, 3]
     total = float(np.abs(lat).sum())
-    print(f"{ev / label}: {len(keep)} of {n} replayed episodes counted "
+    print(f"{replay.where}: {len(keep)} of {n} replayed episodes counted "
           f"({'all' if args.all else 'those reaching the goal'}), {lat.size} steps; "
           f"step-mean |e_lat| {np.abs(lat).mean():.3f} m\n")
     print("| steps | count (share) | mean abs e_lat (m) | median (m) | contribution (m, share) | signed mean (m) | "

@@ -18,56 +18,34 @@ EVAL_DIR is what ``coral eval --out`` wrote (``<map>/results.jsonl`` and
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 
-from coral import BatchEnv
-from coral.evaluation.protocol import eval_config, load_episode_list
-from coral.evaluation.runs import map_label
+import eval_replay
 from coral.sim.layout import ObservationLayout
-from coral.sim.maps import load_world
 from coral.sim.quantities import QUANTITY
-from coral.systems.models import load_policy
 
 REST_MPS = 0.3
 END_M = 10.0
 LIGHTS = {0: "none", 1: "green", 2: "yellow", 3: "red"}
 
 
-def _map_spec(eval_dir: Path, label: str) -> str:
-    for spec in json.loads((eval_dir / "eval.json").read_text()).get("maps", []):
-        if map_label(str(spec)) == label:
-            return str(spec)
-    raise SystemExit(f"{eval_dir / 'eval.json'}: no map labelled {label!r} (pass --map-spec)")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", required=True, help="run directory (its final/) or a directory holding model.zip")
-    ap.add_argument("--eval", required=True, help="coral eval output directory")
-    ap.add_argument("--map-label", default=None, help="map subdirectory of the eval (default: the only one)")
-    ap.add_argument("--map-spec", default=None, help="the map itself (default: from eval.json)")
+    eval_replay.add_arguments(ap)
     ap.add_argument("--n", type=int, default=20, help="stuck episodes to replay at most (default 20)")
     args = ap.parse_args()
 
-    ev = Path(args.eval)
-    label = args.map_label or next(p.name for p in sorted(ev.iterdir()) if (p / "results.jsonl").is_file())
-    rows = [json.loads(x) for x in (ev / label / "results.jsonl").read_text().splitlines()]
-    stuck = sorted((r for r in rows if r["reason"] == "stuck"), key=lambda r: r["index"])[: args.n]
+    replay = eval_replay.EvalReplay.from_args(args)
+    rows = replay.rows
+    stuck = [r for r in rows if r["reason"] == "stuck"][: args.n]
     if not stuck:
-        print(f"{ev / label}: no stuck episodes in {len(rows)}")
+        print(f"{replay.where}: no stuck episodes in {len(rows)}")
         return
-    episodes = load_episode_list(ev / label / "episodes.jsonl")
-    eps = [episodes[r["index"]] for r in stuck]
-    policy = load_policy(args.model)
-    world = load_world(args.map_spec or _map_spec(ev, label))
-    n = len(eps)
-    cfg = eval_config(None, policy.env_config)
-    env = BatchEnv(world, n, json.dumps(cfg), seed=0, threads=1, episodes=eps)
+    policy, env, cfg = replay.env(stuck)
+    n = len(stuck)
     lidar = ObservationLayout.for_env({**policy.env_config, "lidar": {"n_bins": policy.lidar_bins or 0}}).streams.get("lidar")
     names = ("speed", "light_state", "stop_line_distance", "in_junction", "lateral_deviation", "heading_error",
              "route_remaining", "in_stop_zone")
@@ -105,7 +83,7 @@ def main() -> None:
         live &= env.done() == 0
         if not live.any():
             break
-    print(f"{n} stuck episodes of {len(rows)} ({ev / label}), where the car came to rest for good:\n")
+    print(f"{n} stuck episodes of {len(rows)} ({replay.where}), where the car came to rest for good:\n")
     print("| episode | light | stop line (m) | junction | e_lat (m) | heading (rad) | route left (m) | LiDAR min | "
           f"throttle | brake | e_lat {END_M:.0f} m before the end (m) | mean steer from there |")
     print("|---:|:---|---:|:---|---:|---:|---:|---:|---:|---:|---:|---:|")
