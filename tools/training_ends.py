@@ -46,16 +46,14 @@ def play(run: Path, checkpoint: str, steps: int, seed: int = 12345, deterministi
     checkpoint's step with its policy; see the module doc."""
     import torch
     from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+    from stable_baselines3.common.vec_env import VecNormalize
 
     from coral.config import config_from_dict
-    from coral.envs.actions import DEFAULT_ACTION_SPACE, get_action_space
-    from coral.envs.vec_env import ActionSpaceVecEnv, CoralVecEnv
     from coral.sim.maps import load_world
     from coral.systems import get_system
     from coral.systems.models import MODEL_FILE, NORMALIZE_FILE
     from coral.training.curriculum import Curriculum
-    from coral.training.train import env_config
+    from coral.training.train import training_env
 
     if steps < 1:
         raise SystemExit(f"--steps {steps}: must be >= 1")
@@ -71,17 +69,10 @@ def play(run: Path, checkpoint: str, steps: int, seed: int = 12345, deterministi
     if system.needs_vae:
         raise SystemExit(f"{run}: system {system.name} needs its VAE; this tool plays the vector-state systems")
     cur = Curriculum.from_config(cfg, int(meta["total_steps"]), red_light_end=system.red_light_end(cfg))
-    reward = system.reward(cfg, 0)
-    system.set_reward_stage(reward, cur, step)
     world = load_world(meta.get("map_spec") or meta["map"])
     n_envs = int(meta["n_envs"])
     torch.set_num_threads(1)
-    vec = CoralVecEnv(n_envs, reward_fn=reward, world=world, config=env_config(cfg, cur.sim_params(step), system),
-                      seed=seed, threads=1, record=True)
-    acting = system.observe(vec, system.observer(cfg, vec.layout, None))
-    if cfg.ppo.action_space != DEFAULT_ACTION_SPACE:
-        acting = ActionSpaceVecEnv(acting, get_action_space(cfg.ppo.action_space))
-    env: Any = VecMonitor(acting)
+    env: Any = training_env(cfg, system, cur, world, n_envs, step, seed, threads=1).env
     if (ckpt / NORMALIZE_FILE).is_file():
         env = VecNormalize.load(str(ckpt / NORMALIZE_FILE), env)
         env.training = False

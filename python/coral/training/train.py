@@ -25,7 +25,7 @@ import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
@@ -177,6 +177,34 @@ def _latest_checkpoint(out: Path) -> Path | None:
 
 
 
+class TrainingEnv(NamedTuple):
+    """What :func:`training_env` builds."""
+
+    reward: Any
+    vec: CoralVecEnv
+    observer: Any
+    #: ``vec`` with the system's observations and action space, under SB3's
+    #: episode monitor: what normalization (the caller's) wraps.
+    env: VecMonitor
+
+
+def training_env(cfg: Config, system: System, cur: Curriculum, world: Any, n_envs: int, step: int, seed: int,
+                 vae: Any = None, threads: int | None = None) -> TrainingEnv:
+    """The env PPO trains on at global ``step``: the system's reward at that
+    step's stage and ``n_envs`` simulator envs with the stage's parameters,
+    seeded ``seed``, seen through the system's observer and action space
+    (training, and tools that replay a checkpoint's training episodes)."""
+    reward = system.reward(cfg, 0)
+    system.set_reward_stage(reward, cur, step)
+    vec = CoralVecEnv(n_envs, reward_fn=reward, world=world, config=env_config(cfg, cur.sim_params(step), system),
+                      seed=seed, threads=cfg.train.sim_threads if threads is None else threads, record=True)
+    observer = system.observer(cfg, vec.layout, vae)
+    acting: Any = system.observe(vec, observer)
+    if cfg.ppo.action_space != DEFAULT_ACTION_SPACE:
+        acting = ActionSpaceVecEnv(acting, get_action_space(cfg.ppo.action_space))
+    return TrainingEnv(reward, vec, observer, VecMonitor(acting))
+
+
 def train(run: RunSpec) -> Path:
     """Trains (or resumes) one run; returns the final model directory."""
     cfg = run.config
@@ -217,15 +245,9 @@ def train(run: RunSpec) -> Path:
         if start_step >= total:
             print(f"[coral] {out} is complete ({start_step:,} of {total:,} steps)", file=sys.stderr)
             return out / "final"
-    reward = system.reward(cfg, 0)
-    system.set_reward_stage(reward, cur, start_step)
     # A checkpoint with the envs' state resumes exactly (its streams go on
     # where they were); an older one draws fresh episodes from seed + step.
     exact = ckpt is not None and has_resume_state(ckpt)
-    vec = CoralVecEnv(n_envs, reward_fn=reward, world=world,
-                      config=env_config(cfg, cur.sim_params(start_step), system),
-                      seed=run.seed if ckpt is None or exact else run.seed + start_step,
-                      threads=cfg.train.sim_threads, record=True)
     vae = None
     if system.needs_vae:
         from coral.vae import load_vae
@@ -233,11 +255,8 @@ def train(run: RunSpec) -> Path:
         assert run.vae is not None
         vae = load_vae(run.vae)
         system.check_vae(vae, run.vae)
-    observer = system.observer(cfg, vec.layout, vae)
-    acting: Any = system.observe(vec, observer)
-    if cfg.ppo.action_space != DEFAULT_ACTION_SPACE:
-        acting = ActionSpaceVecEnv(acting, get_action_space(cfg.ppo.action_space))
-    monitored = VecMonitor(acting)
+    reward, vec, observer, monitored = training_env(cfg, system, cur, world, n_envs, start_step,
+                                                    run.seed if ckpt is None or exact else run.seed + start_step, vae)
     norm: VecNormalize | None
     if ckpt is not None and (ckpt / NORMALIZE_FILE).is_file():
         norm = VecNormalize.load(str(ckpt / NORMALIZE_FILE), monitored)
