@@ -198,6 +198,36 @@ def test_tolerance_end_reward_is_none_in_the_paper_config_and_the_tolerance_valu
         load_config(overrides={"reward.terminal.tolerance": [1]})
 
 
+def test_route_term_pays_in_full_in_the_paper_config_and_in_proportion_to_speed_when_set() -> None:
+    from coral.rewards.stage_aware import StageAwareReward
+
+    # Rows: aligned on the centreline at 0, 1.25 and 5 m/s; standing in a red
+    # light's stop zone; standing 3 m off a 3.5 m lane, turned across it (a
+    # negative term).
+    speed = [0.0, 1.25, 5.0, 0.0, 0.0]
+    q = np.zeros((5, len(QUANTITY)), np.float32)
+    q[:, QUANTITY["speed"]] = speed
+    q[:, QUANTITY["route_alignment"]] = 1.0
+    q[:, QUANTITY["lane_width"]] = 3.5
+    q[3, QUANTITY["in_stop_zone"]] = 1.0
+    q[4, QUANTITY["lateral_deviation"]] = 3.0
+    q[4, QUANTITY["route_alignment"]] = 0.0
+    q[4, QUANTITY["waypoint_angle"]] = np.pi / 2
+    q[4, QUANTITY["heading_error"]] = np.pi / 2
+    assert CFG.reward.route.full_pay_speed_mps == 0.0
+    paper = StageAwareReward(CFG.reward).route(q)
+    full = 0.6 * (0.25 + 0.75) + 0.4
+    off = 0.4 * (1 - 3.0 / 1.75 - 0.25)
+    assert off < 0
+    np.testing.assert_allclose(paper, [full, full, full, full, off], rtol=1e-6)
+    tuned = load_config(ROOT / "configs" / "coral-stuckend-turns-routepay.toml")
+    assert tuned.reward.route.full_pay_speed_mps == 2.5
+    np.testing.assert_allclose(StageAwareReward(tuned.reward).route(q), [0.0, full / 2, full, full, off], rtol=1e-6)
+    for bad in (-1.0, 50.0, float("nan")):
+        with pytest.raises(ConfigError, match="reward.route.full_pay_speed_mps"):
+            load_config(overrides={"reward.route.full_pay_speed_mps": bad})
+
+
 def test_turn_fraction_is_off_in_the_paper_config_and_makes_training_routes_turn_when_on() -> None:
     from coral.evaluation.route_kinds import route_kind
     from coral.training.curriculum import Curriculum

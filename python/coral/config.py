@@ -118,6 +118,11 @@ class RouteTerms:
     #: this far ahead (m; 0 = the next 2 m waypoint, the paper): the next
     #: waypoint's angle swings towards 90 degrees as the car passes it.
     waypoint_lookahead_m: float = 0.0
+    #: The route term's positive part is paid in full from this speed on and
+    #: in proportion to the speed below it (m/s; 0 = always in full, the
+    #: paper), except in a red light's stop zone: the paper pays a car that
+    #: stands aligned on the route as much as one that drives it.
+    full_pay_speed_mps: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -393,6 +398,9 @@ def _validate(c: Config, src: str) -> None:
     la = c.reward.route.waypoint_lookahead_m
     if not (math.isfinite(la) and 0 <= la <= 50):
         raise bad("reward.route.waypoint_lookahead_m", la, "must be in [0, 50] m (0 = the next waypoint, the paper)")
+    fp = c.reward.route.full_pay_speed_mps
+    if not (math.isfinite(fp) and 0 <= fp <= 30):
+        raise bad("reward.route.full_pay_speed_mps", fp, "must be in [0, 30] m/s (0 = always paid in full, the paper)")
     if c.reward.safety.v_min_mps <= 0 or min(c.reward.safety.v_base_mps) < c.reward.safety.v_min_mps:
         raise bad("reward.safety.v_base_mps", c.reward.safety.v_base_mps, "need v_base >= v_min > 0")
     a = c.reward.safety.red_stop_decel_mps2

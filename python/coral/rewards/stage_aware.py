@@ -95,7 +95,14 @@ class StageAwareReward:
         half_w = 0.5 * np.maximum(_col(q, "lane_width"), 1e-3)
         path = (1.0 - np.abs(_col(q, "lateral_deviation")) / half_w
                 - r.lambda_heading * np.abs(_col(q, "heading_error")) / (np.pi / 2))
-        return b3 * align + b4 * path
+        out = b3 * align + b4 * path
+        if r.full_pay_speed_mps > 0:
+            # Only what the term pays scales with speed: standing off the
+            # route still costs in full. A stop for a red light is paid.
+            pay = np.clip(_col(q, "speed") / r.full_pay_speed_mps, 0.0, 1.0)
+            pay = np.where(_col(q, "in_stop_zone") > 0.5, 1.0, pay)
+            out = np.where(out > 0, out * pay, out)
+        return out
 
     def target_speed(self, q: npt.NDArray[np.float32]) -> F:
         s = self.cfg.safety
