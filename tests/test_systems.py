@@ -228,6 +228,32 @@ def test_route_term_pays_in_full_in_the_paper_config_and_in_proportion_to_speed_
             load_config(overrides={"reward.route.full_pay_speed_mps": bad})
 
 
+def test_lateral_cost_is_linear_in_the_paper_config_and_steeper_near_the_centreline_when_set() -> None:
+    from coral.rewards.stage_aware import StageAwareReward
+
+    # Aligned rows on a 3.5 m lane (half width 1.75 m), 0 / 0.4375 / 1.75 /
+    # 3.5 m off the centreline, one to the left (negative), at 5 m/s.
+    lat = [0.0, -0.4375, 1.75, 3.5]
+    q = np.zeros((4, len(QUANTITY)), np.float32)
+    q[:, QUANTITY["speed"]] = 5.0
+    q[:, QUANTITY["route_alignment"]] = 1.0
+    q[:, QUANTITY["lane_width"]] = 3.5
+    q[:, QUANTITY["lateral_deviation"]] = lat
+    assert CFG.reward.route.lateral_exponent == 1.0
+    align = 0.6 * (0.25 + 0.75)
+    np.testing.assert_allclose(StageAwareReward(CFG.reward).route(q),
+                               [align + 0.4 * (1 - x) for x in (0.0, 0.25, 1.0, 2.0)], rtol=1e-6)
+    tuned = load_config(ROOT / "configs" / "coral-stuckend-latexp.toml")
+    assert tuned.reward.route.lateral_exponent == 0.5
+    # The square root inside the lane (0.25 -> 0.5), the paper's cost at the
+    # lane's edge and beyond it.
+    np.testing.assert_allclose(StageAwareReward(tuned.reward).route(q),
+                               [align + 0.4 * (1 - x) for x in (0.0, 0.5, 1.0, 2.0)], rtol=1e-6)
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match="reward.route.lateral_exponent"):
+            load_config(overrides={"reward.route.lateral_exponent": bad})
+
+
 def test_turn_fraction_is_off_in_the_paper_config_and_makes_training_routes_turn_when_on() -> None:
     from coral.evaluation.route_kinds import route_kind
     from coral.training.curriculum import Curriculum

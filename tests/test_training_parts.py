@@ -339,6 +339,7 @@ TUNED = [
     ("coral-stuckend-turns-stuckpen.toml", "coral-stuckend-turns.toml", "reward.terminal.stuck"),
     ("coral-stuckend-turns-tolpen.toml", "coral-stuckend-turns-stuckpen.toml", "reward.terminal.tolerance"),
     ("coral-stuckend-turns-routepay.toml", "coral-stuckend-turns.toml", "reward.route.full_pay_speed_mps"),
+    ("coral-stuckend-latexp.toml", "coral-stuckend.toml", "reward.route.lateral_exponent"),
     ("coral-gamma.toml", "coral-beta-traffic.toml", "ppo.gamma"),
     ("coral-traffic-follow.toml", "coral-traffic.toml", "reward.safety.follow_decel_mps2"),
 ]

@@ -123,6 +123,11 @@ class RouteTerms:
     #: paper), except in a red light's stop zone: the paper pays a car that
     #: stands aligned on the route as much as one that drives it.
     full_pay_speed_mps: float = 0.0
+    #: The path part's lateral cost inside the lane is (|e_lat| / half the
+    #: lane width) to this power, linear beyond the lane's edge (1 = linear
+    #: everywhere, the paper): below 1 it grows faster near the centreline,
+    #: where the linear cost of a steady 0.5 m offset is 0.11 per step.
+    lateral_exponent: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -401,6 +406,9 @@ def _validate(c: Config, src: str) -> None:
     fp = c.reward.route.full_pay_speed_mps
     if not (math.isfinite(fp) and 0 <= fp <= 30):
         raise bad("reward.route.full_pay_speed_mps", fp, "must be in [0, 30] m/s (0 = always paid in full, the paper)")
+    le = c.reward.route.lateral_exponent
+    if not (math.isfinite(le) and 0 < le <= 1):
+        raise bad("reward.route.lateral_exponent", le, "must be in (0, 1] (1 = linear, the paper)")
     if c.reward.safety.v_min_mps <= 0 or min(c.reward.safety.v_base_mps) < c.reward.safety.v_min_mps:
         raise bad("reward.safety.v_base_mps", c.reward.safety.v_base_mps, "need v_base >= v_min > 0")
     a = c.reward.safety.red_stop_decel_mps2

@@ -93,7 +93,12 @@ class StageAwareReward:
         b1, b2, b3, b4 = r.beta
         align = b1 * _col(q, "route_alignment") + b2 * np.cos(_col(q, "waypoint_angle"))
         half_w = 0.5 * np.maximum(_col(q, "lane_width"), 1e-3)
-        path = (1.0 - np.abs(_col(q, "lateral_deviation")) / half_w
+        lat = np.abs(_col(q, "lateral_deviation")) / half_w
+        if r.lateral_exponent != 1.0:
+            # Steeper near the centreline, unchanged at the lane's edge and
+            # beyond it, so leaving the lane costs what the paper charges.
+            lat = np.where(lat < 1.0, lat ** r.lateral_exponent, lat)
+        path = (1.0 - lat
                 - r.lambda_heading * np.abs(_col(q, "heading_error")) / (np.pi / 2))
         out = b3 * align + b4 * path
         if r.full_pay_speed_mps > 0:
