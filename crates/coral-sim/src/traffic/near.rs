@@ -7,6 +7,11 @@ use crate::geom::Vec2;
 /// km) round by under a millimetre, so 10 cm can only admit more points.
 const MARGIN_M: f64 = 0.1;
 
+/// Lanes of one pass of [`NearPoints::any_within`]: the coordinate lists
+/// are padded to a multiple of it, so the pass has no scalar tail (which
+/// cost as much as the vector part at 20-31 points).
+const CHUNK: usize = 8;
+
 /// Points laid out as f32 offsets from the first one, x and y apart, so
 /// that [`NearPoints::any_within`] is one pass the compiler vectorizes
 /// (four lanes). It only ever says "maybe" for a point the exact test
@@ -22,6 +27,7 @@ pub(crate) struct NearPoints {
 
 impl NearPoints {
     pub(crate) fn reserve(&mut self, n: usize) {
+        let n = n.div_ceil(CHUNK) * CHUNK;
         for v in [&mut self.x, &mut self.y] {
             v.reserve(n.saturating_sub(v.capacity()));
         }
@@ -39,6 +45,10 @@ impl NearPoints {
         self.origin = o;
         self.x.extend(points.clone().map(|p| (p.x - o.x) as f32));
         self.y.extend(points.map(|p| (p.y - o.y) as f32));
+        // NaN padding: every comparison with it is false, whatever `r`.
+        let padded = self.x.len().div_ceil(CHUNK) * CHUNK;
+        self.x.resize(padded, f32::NAN);
+        self.y.resize(padded, f32::NAN);
     }
 
     /// Whether any point may lie within `r_m` of `p` (every one that does
@@ -47,12 +57,12 @@ impl NearPoints {
         let r = r_m + MARGIN_M;
         let r2 = (r * r) as f32;
         let (px, py) = ((p.x - self.origin.x) as f32, (p.y - self.origin.y) as f32);
-        let n = self.x.len().min(self.y.len());
-        let (xs, ys) = (&self.x[..n], &self.y[..n]);
         let mut hit = false;
-        for k in 0..n {
-            let (dx, dy) = (px - xs[k], py - ys[k]);
-            hit |= dx * dx + dy * dy <= r2;
+        for (xs, ys) in self.x.chunks_exact(CHUNK).zip(self.y.chunks_exact(CHUNK)) {
+            for k in 0..CHUNK {
+                let (dx, dy) = (px - xs[k], py - ys[k]);
+                hit |= dx * dx + dy * dy <= r2;
+            }
         }
         hit
     }
@@ -75,7 +85,13 @@ mod tests {
             assert!(near.any_within(p, 5.000_001), "point {k} inside");
             assert!(!near.any_within(p, 4.8), "point {k}: nothing within 4.8 m + margin");
         }
+        // 13 points: the last five share a chunk with three pads, which no
+        // radius reaches, not even an infinite one.
+        assert!(near.any_within(base, f64::INFINITY));
+        near.set(pts[..1].iter().copied());
+        assert!(!near.any_within(pts[12], 100.0), "a pad is never near");
         near.set(std::iter::empty());
         assert!(!near.any_within(base, 1e9));
+        assert!(!near.any_within(base, f64::INFINITY));
     }
 }
