@@ -283,3 +283,62 @@ def test_training_ends_tool_replays_a_checkpoint_in_its_training_env(run_dir: Pa
             assert min(ends.terms[reason]["terminal"]) > 0
     with pytest.raises(SystemExit, match="not found"):
         tool.play(run_dir, "step_1", steps=1)
+
+
+def test_blind_replay_tool_reproduces_the_eval_and_blinds_only_the_lidar(run_dir: Path, tmp_path: Path) -> None:
+    """tools/blind_replay.py replays an eval's episodes: as played it gives
+    the recorded ends; blind, the policy sees every LiDAR bin at 1.0 and
+    the rest of the observation as played (the first step's, from the same
+    start)."""
+    import argparse
+    import importlib.util
+
+    import numpy as np
+
+    from coral.sim.layout import ObservationLayout
+
+    tools = Path(__file__).parents[1] / "tools"
+    sys.path.insert(0, str(tools))  # the tool imports eval_replay beside it
+    try:
+        spec = importlib.util.spec_from_file_location("blind_replay", tools / "blind_replay.py")
+        assert spec is not None and spec.loader is not None
+        tool = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(tool)
+        import eval_replay
+    finally:
+        sys.path.remove(str(tools))
+    ev = tmp_path / "ev"
+    assert main(["eval", "--model", str(run_dir), "--maps", "compact", "--n", "3", "--d-min", "20", "--d-max", "40",
+                 "--out", str(ev), "--quiet"]) == 0
+    replay = eval_replay.EvalReplay.from_args(argparse.Namespace(eval=str(ev), model=str(run_dir), map_label=None,
+                                                                 map_spec=None))
+    seen: dict[bool, list[np.ndarray]] = {False: [], True: []}
+    build = replay.env
+
+    class Spy:
+        """The loaded policy, recording the observations it is given."""
+
+        def __init__(self, policy: object, blind: bool) -> None:
+            self._policy, self._blind = policy, blind
+
+        def __getattr__(self, name: str) -> object:
+            return getattr(self._policy, name)
+
+        def __call__(self, obs: np.ndarray) -> np.ndarray:
+            seen[self._blind].append(obs.copy())
+            return self._policy(obs)  # type: ignore[operator, no-any-return]
+
+    for blind in (False, True):
+        def env(rows: list[dict[str, object]], blind: bool = blind) -> tuple[object, object, dict[str, object]]:
+            policy, batch, cfg = build(rows)
+            return Spy(policy, blind), batch, cfg
+        replay.env = env  # type: ignore[method-assign, assignment]
+        ends = tool.play(replay, replay.rows, blind=blind)
+        if not blind:
+            assert ends == [r["reason"] for r in replay.rows]
+    lidar = ObservationLayout.for_bins(64).stream("lidar")
+    assert all((o[:, lidar] == 1.0).all() for o in seen[True])
+    assert not all((o[:, lidar] == 1.0).all() for o in seen[False]), "the compact town's scene is within range"
+    rest = np.ones(seen[True][0].shape[1], dtype=bool)
+    rest[lidar] = False
+    np.testing.assert_array_equal(seen[True][0][:, rest], seen[False][0][:, rest])
