@@ -340,6 +340,7 @@ TUNED = [
     ("coral-stuckend-turns-tolpen.toml", "coral-stuckend-turns-stuckpen.toml", "reward.terminal.tolerance"),
     ("coral-stuckend-turns-routepay.toml", "coral-stuckend-turns.toml", "reward.route.full_pay_speed_mps"),
     ("coral-stuckend-latexp.toml", "coral-stuckend.toml", "reward.route.lateral_exponent"),
+    ("coral-stuckend-parked.toml", "coral-stuckend.toml", "traffic.parked_per_km"),
     ("coral-gamma.toml", "coral-beta-traffic.toml", "ppo.gamma"),
     ("coral-traffic-follow.toml", "coral-traffic.toml", "reward.safety.follow_decel_mps2"),
 ]
@@ -351,7 +352,8 @@ def test_each_tuned_config_differs_from_its_base_config_in_its_one_key(name: str
 
     was = _flat(as_dict(load_config(DEFAULT_CONFIG.parent / base)))
     tuned = _flat(as_dict(load_config(DEFAULT_CONFIG.parent / name)))
-    assert [k for k in was if was[k] != tuned[k] and k != "source"] == [key]
+    # Both key sets: a table the base leaves empty ([traffic]) has no keys there.
+    assert sorted(k for k in was.keys() | tuned.keys() if was.get(k) != tuned.get(k) and k != "source") == [key]
 
 
 #: Configs that train in traffic (the ``[traffic]`` table and its ramp over
