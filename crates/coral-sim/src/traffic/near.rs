@@ -14,7 +14,7 @@ const CHUNK: usize = 8;
 
 /// Points laid out as f32 offsets from the first one, x and y apart, so
 /// that [`NearPoints::any_within`] is one pass the compiler vectorizes
-/// (four lanes). It only ever says "maybe" for a point the exact test
+/// (four f32 lanes, two vectors per chunk of [`CHUNK`] points). It only ever says "maybe" for a point the exact test
 /// might pass: callers run their exact test after a `true`, so what they
 /// decide is unchanged. The offsets keep f32 precise where a map sits at
 /// large georeferenced coordinates.
